@@ -1,0 +1,1 @@
+"""Synthetic scenes, trajectories and observation models (installed as ``linebackend.datasets``)."""

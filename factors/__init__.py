@@ -1,0 +1,1 @@
+"""GTSAM factors for line landmarks (installed as ``linebackend.factors``)."""
