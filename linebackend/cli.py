@@ -1,0 +1,72 @@
+"""The ``linebackend`` command line: an argparse builder and thin ``run(args)`` layers.
+
+Each subcommand lives in its own module ``linebackend.commands.<name>`` exposing
+``add_parser(subparsers)`` (builds its parser and sets ``func``) and a ``run(args) -> int``.
+The library functions they call are testable without argparse. Known errors
+(:class:`linebackend.errors.LineBackendError` and ``OSError``) become a one-line message on
+stderr and exit code 2; ``--debug`` shows the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from linebackend import __version__
+from linebackend.errors import LineBackendError
+
+# Subcommand modules, in the order ``--help`` lists them. A module missing from this checkout is
+# skipped so that a partial install still offers the rest.
+SUBCOMMAND_MODULES: tuple[str, ...] = (
+    "linebackend.commands.demo",
+    "linebackend.commands.simulate",
+    "linebackend.commands.refine",
+    "linebackend.commands.evaluate",
+    "linebackend.commands.replay",
+    "linebackend.commands.regress",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the top-level parser with every available subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="linebackend",
+        description="Factor-graph line SLAM backend (Plücker lines, GTSAM, iSAM2).",
+    )
+    parser.add_argument("--version", action="version", version=f"linebackend {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for module_name in SUBCOMMAND_MODULES:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name == module_name:
+                continue
+            raise
+        module.add_parser(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``linebackend`` console script; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 1
+    try:
+        return int(args.func(args) or 0)
+    except (LineBackendError, OSError) as exc:
+        if args.debug:
+            raise
+        print(f"linebackend {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

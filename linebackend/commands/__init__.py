@@ -1,0 +1,1 @@
+"""Subcommands of the ``linebackend`` command line, one module each."""
