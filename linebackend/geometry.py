@@ -217,7 +217,8 @@ class PluckerLine:
         """Intersection line of two planes ``[a, b, c, e]`` (``a x + b y + c z + e = 0``).
 
         With ``pi1 = [n1, e1]`` and ``pi2 = [n2, e2]``: ``d = n1 × n2`` and
-        ``m = e2 n1 − e1 n2`` (for ``x`` on both planes ``x × (n1 × n2) = n1 (x·n2) − n2 (x·n1)``).
+        ``m = e1 n2 − e2 n1`` (for ``x`` on both planes ``x × (n1 × n2) = n1 (x·n2) − n2 (x·n1)``
+        with ``x·n_i = −e_i``).
         These are the dual Plücker coordinates of note 000 §4 rewritten for ``m = p × d``.
 
         Raises
@@ -234,7 +235,7 @@ class PluckerLine:
         d = np.cross(n1, n2)
         if np.linalg.norm(d) <= tol * l1 * l2:
             raise ValueError("from_planes: the planes are parallel, they do not meet in a line")
-        return cls(d, e2 * n1 - e1 * n2)
+        return cls(d, e1 * n2 - e2 * n1)
 
     @classmethod
     def from_homogeneous_points_xyzw(
