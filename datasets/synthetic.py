@@ -1,0 +1,239 @@
+"""Synthetic segment logs: scene + trajectory + observation model + odometry -> a log.
+
+Conventions: ``world_T_camera`` is a ``gtsam.Pose3`` T_world_camera (camera x right, y down,
+z forward; world z up); ``previous_T_current`` is T_previous_current; GTSAM's tangent order
+``[ω, v]`` (rotation first) for the odometry noise, which perturbs on the right:
+``measured = true · Exp(ξ)``, ``ξ ~ N(0, diag(odometry_sigma²))``.
+
+The pose guess of frame 0 is the true pose; the guess of frame k is the dead-reckoned chain
+``guess_{k-1} · measured_k``, so the guesses drift as a real front end's do. The track id of a
+correctly associated segment is the id of its true line. All randomness comes from one seed:
+:class:`numpy.random.SeedSequence` ``(seed)`` is split into independent streams for the scene,
+the odometry and the observations, so (scene, trajectory, frames, config, seed) reproduces the
+log byte for byte, and changing an observation knob leaves the scene and the odometry unchanged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from linebackend.datasets.observation import (
+    DEFAULT_ODOMETRY_SIGMA,
+    POSE_DOF,
+    FrameObservations,
+    ObservationConfig,
+    ObservationMode,
+    ObservationStats,
+    RenderConfig,
+    observe_lines,
+    visible_projections,
+)
+from linebackend.datasets.scenes import SCENES, Scene, build_scene
+from linebackend.datasets.trajectories import TRAJECTORIES, build_trajectory
+
+from linebackend.types import EUROC_LIKE_CAMERA, Frame, GroundTruth, PinholeCamera, SegmentLogHeader
+
+__all__ = [
+    "DEFAULT_ODOMETRY_SIGMA",
+    "FRAME_PERIOD_S",
+    "ObservationConfig",
+    "ObservationMode",
+    "ObservationStats",
+    "RenderConfig",
+    "SCENES",
+    "TRAJECTORIES",
+    "SyntheticLog",
+    "simulate",
+]
+
+#: Time between frames of a synthetic log (seconds).
+FRAME_PERIOD_S = 0.05
+#: Default number of frames.
+DEFAULT_FRAMES = 100
+
+#: ``progress(done, total)`` callback.
+ProgressCallback = Callable[[int, int], None]
+
+
+@dataclass(frozen=True, eq=False)
+class SyntheticLog:
+    """A generated log with its ground truth.
+
+    Attributes
+    ----------
+    header, frames
+        What a segment log file holds (``frames[0]`` has the true pose and no odometry; later
+        frames carry the measured odometry and the dead-reckoned pose guess).
+    groundtruth
+        True poses per frame and true 3D segments per line id.
+    observations
+        Per frame, the truth behind each row (source line id, visible lines); row-aligned with
+        ``frames[i].segments_px``.
+    stats
+        Totals over the log of what the observation model did.
+    scene
+        The scene the log was generated from.
+    """
+
+    header: SegmentLogHeader
+    frames: list[Frame]
+    groundtruth: GroundTruth
+    observations: list[FrameObservations] = field(default_factory=list)
+    stats: ObservationStats = field(default_factory=ObservationStats)
+    scene: Scene | None = None
+
+    @property
+    def mean_visible_lines(self) -> float:
+        """Mean number of visible lines per frame."""
+        if not self.observations:
+            return 0.0
+        return float(np.mean([len(o.visible_line_ids) for o in self.observations]))
+
+
+def _noisy_odometry(
+    true_poses: Sequence[gtsam.Pose3], sigma: Sequence[float], rng: np.random.Generator
+) -> list[gtsam.Pose3]:
+    """Measured T_previous_current for frames 1..n-1 (right-perturbed true relative poses)."""
+    sigma_vec = np.asarray(sigma, dtype=float)
+    measured = []
+    for previous, current in zip(true_poses[:-1], true_poses[1:], strict=True):
+        previous_T_current = previous.between(current)
+        xi = rng.normal(size=POSE_DOF) * sigma_vec
+        measured.append(previous_T_current.compose(gtsam.Pose3.Expmap(xi)))
+    return measured
+
+
+def simulate(
+    scene: str | Scene = "room",
+    trajectory: str | Sequence[gtsam.Pose3] | None = None,
+    frames: int = DEFAULT_FRAMES,
+    seed: int = 0,
+    config: ObservationConfig = ObservationConfig(),  # noqa: B008 - frozen, immutable default
+    scene_size: int | None = None,
+    camera: PinholeCamera = EUROC_LIKE_CAMERA,
+    progress: ProgressCallback | None = None,
+) -> SyntheticLog:
+    """Generate a synthetic segment log and its ground truth.
+
+    Parameters
+    ----------
+    scene
+        A name of :data:`SCENES` or a prebuilt :class:`Scene`.
+    trajectory
+        A name of :data:`TRAJECTORIES`, or explicit true poses ``world_T_camera`` (then
+        ``frames`` is their number); ``None``: the scene's default trajectory.
+    frames
+        Number of frames (at least 2).
+    seed
+        Seed of every random choice (scene layout, odometry noise, observations).
+    config
+        The observation model (:class:`ObservationConfig`); ``ObservationConfig.noise_free()``
+        gives exact data.
+    scene_size
+        Approximate number of segments of the scene (``None``: the scene's default).
+    camera
+        Intrinsics and image size.
+    progress
+        Called as ``progress(done, total)`` after each frame.
+
+    Returns
+    -------
+    SyntheticLog
+    """
+    scene_seq, odometry_seq, observation_seq = np.random.SeedSequence(seed).spawn(3)
+    if isinstance(scene, Scene):
+        scene_obj = scene
+    else:
+        scene_obj = build_scene(scene, scene_size, np.random.default_rng(scene_seq))
+    if trajectory is None:
+        trajectory = scene_obj.default_trajectory
+    if isinstance(trajectory, str):
+        trajectory_name = trajectory
+        true_poses = build_trajectory(trajectory, scene_obj, frames)
+    else:
+        trajectory_name = "custom"
+        true_poses = list(trajectory)
+        if len(true_poses) < 2:
+            raise ValueError("a trajectory needs at least 2 poses")
+    frame_count = len(true_poses)
+
+    odometry = _noisy_odometry(
+        true_poses, config.odometry_sigma, np.random.default_rng(odometry_seq)
+    )
+    guesses = [true_poses[0]]
+    for previous_T_current in odometry:
+        guesses.append(guesses[-1].compose(previous_T_current))
+
+    observation_rng = np.random.default_rng(observation_seq)
+    renderer = None
+    if config.mode is ObservationMode.RENDER:
+        from linebackend.datasets.render import FrameRenderer
+
+        renderer = FrameRenderer(camera, config)
+
+    line_ids = scene_obj.line_ids
+    log_frames: list[Frame] = []
+    observations: list[FrameObservations] = []
+    stats = ObservationStats()
+    for index, world_T_camera in enumerate(true_poses):
+        visible_ids, visible_px = visible_projections(
+            line_ids, scene_obj.segments_world, world_T_camera, camera, config
+        )
+        if renderer is None:
+            observed = observe_lines(
+                visible_ids, visible_px, line_ids, camera, config, observation_rng
+            )
+        else:
+            observed = renderer.observe(
+                scene_obj, world_T_camera, visible_ids, line_ids, observation_rng
+            )
+        stats.add(observed.stats)
+        observations.append(observed)
+        log_frames.append(
+            Frame(
+                frame=index,
+                stamp=round(index * FRAME_PERIOD_S, 9),
+                world_T_camera=guesses[index],
+                previous_T_current=None if index == 0 else odometry[index - 1],
+                track_ids=observed.track_ids,
+                segments_px=observed.segments_px,
+            )
+        )
+        if progress is not None:
+            progress(index + 1, frame_count)
+
+    pixel_sigma = config.render.nominal_pixel_sigma if renderer is not None else config.pixel_sigma
+    header = SegmentLogHeader(
+        camera=camera,
+        pixel_sigma=float(pixel_sigma),
+        odometry_sigma=tuple(float(s) for s in config.odometry_sigma),  # type: ignore[arg-type]
+        extra={
+            "generator": {
+                "name": "linebackend.datasets.synthetic",
+                "scene": scene_obj.name,
+                "scene_lines": int(len(scene_obj)),
+                "trajectory": trajectory_name,
+                "frames": int(frame_count),
+                "seed": int(seed),
+                "observations": config.mode.value,
+            }
+        },
+    )
+    groundtruth = GroundTruth(
+        poses={i: pose for i, pose in enumerate(true_poses)},
+        lines={
+            int(line_id): np.array(segment, dtype=np.float64)
+            for line_id, segment in zip(line_ids.tolist(), scene_obj.segments_world, strict=True)
+        },
+    )
+    return SyntheticLog(
+        header=header,
+        frames=log_frames,
+        groundtruth=groundtruth,
+        observations=observations,
+        stats=stats,
+        scene=scene_obj,
+    )
