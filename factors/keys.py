@@ -1,0 +1,42 @@
+"""The key scheme: one GTSAM key per camera pose and two per line landmark.
+
+* ``pose_key(frame)``   = ``gtsam.symbol('x', frame)``: ``gtsam.Pose3`` T_world_camera of a frame.
+* ``line_u_key(id)``    = ``gtsam.symbol('u', id)``: ``gtsam.Rot3`` U of the line's orthonormal
+  representation (tangent θ, 3-D, update U·Exp(θ)).
+* ``line_w_key(id)``    = ``gtsam.symbol('w', id)``: ``gtsam.Rot2`` W of the same line (tangent φ,
+  1-D, update W·R(φ)).
+
+Frame numbers and line ids must lie in ``[0, 2**56)`` (the index part of a GTSAM symbol).
+"""
+
+from __future__ import annotations
+
+import gtsam
+
+POSE_SYMBOL = "x"
+LINE_U_SYMBOL = "u"
+LINE_W_SYMBOL = "w"
+
+_MAX_INDEX = 2**56
+
+
+def _index(value: int, what: str) -> int:
+    index = int(value)
+    if index != value or not 0 <= index < _MAX_INDEX:
+        raise ValueError(f"{what} must be an integer in [0, 2**56), got {value!r}")
+    return index
+
+
+def pose_key(frame: int) -> int:
+    """Key of the ``gtsam.Pose3`` T_world_camera of ``frame``."""
+    return gtsam.symbol(POSE_SYMBOL, _index(frame, "frame"))
+
+
+def line_u_key(line_id: int) -> int:
+    """Key of the ``gtsam.Rot3`` U of line ``line_id``."""
+    return gtsam.symbol(LINE_U_SYMBOL, _index(line_id, "line id"))
+
+
+def line_w_key(line_id: int) -> int:
+    """Key of the ``gtsam.Rot2`` W of line ``line_id``."""
+    return gtsam.symbol(LINE_W_SYMBOL, _index(line_id, "line id"))

@@ -1,0 +1,504 @@
+"""The line reprojection factor: pixel distances of a segment's endpoints to the projected line.
+
+Values and conventions
+----------------------
+* Pose key: a ``gtsam.Pose3`` **T_world_camera** (``world_T_camera = (R, t)``: a point ``p_c`` in the
+  camera maps to ``R p_c + t`` in the world). GTSAM perturbs on the right,
+  ``T · Exp(ξ)`` with ``ξ = [ω, v]`` (rotation first). Camera frame: x right, y down, z forward.
+* Line keys: the orthonormal representation of the world line (Bartoli & Sturm 2005), a
+  ``gtsam.Rot3`` U and a ``gtsam.Rot2`` W, with ``m_w = w1·u1`` and ``d_w = w2·u2``
+  (``u_i`` the columns of U, ``(w1, w2) = (cos, sin)`` of W; this scale has ``|m|² + |d|² = 1``),
+  updated ``U·Exp(θ)`` and ``W·R(φ)``.
+* Calibration: ``gtsam.Cal3_S2`` with zero skew (a non-zero skew is rejected). Pixel origin at the
+  centre of the top-left pixel.
+
+The measurement model (note 000, eqs. 65–68, re-derived for these conventions)
+-----------------------------------------------------------------------------
+The line in camera coordinates is ``m_c = Rᵀ (m_w − t × d_w)``, ``d_c = Rᵀ d_w``. Its image is
+``l = K_L · m_c`` with the line intrinsic matrix (the cofactor of K)
+``K_L = [[fy, 0, 0], [0, fx, 0], [−fy·cx, −fx·cy, fx·fy]]``. The error is the pair of *signed*
+distances in pixels, unwhitened, of the measured endpoints ``x_k = (u_k, v_k, 1)``::
+
+    e_k = (x_k · l) / ρ,     ρ = sqrt(l1² + l2²),   k = start, end.
+
+(The sign follows the orientation of ``(m, d)``; it is smooth on the manifold.) The noise model
+whitens, so ``gtsam.noiseModel.Robust`` (Huber, Cauchy, Tukey, …) works as with any factor.
+
+Jacobians (derived here; note 000's eq. 85 is for T_camera_world with a left perturbation):
+with ``B = ∂e/∂m_c`` (2×3) = ``[∂e/∂l] · K_L`` and ``∂e_k/∂l = (x_k − e_k·l/ρ ⊙ [1, 1, 0]) / ρ``,
+
+* ``∂m_c/∂ω = [m_c]×`` and ``∂m_c/∂v = [d_c]×`` (right perturbation of T_world_camera), so
+  ``e_D_pose = [B·[m_c]×, B·[d_c]×]`` (2×6);
+* with ``u_ic = Rᵀ u_i`` and ``τ = Rᵀ t``: ``∂m_c/∂θ = [−s·τ×u3c, −c·u3c, c·u2c + s·τ×u1c]`` and
+  ``∂m_c/∂φ = −s·u1c − c·τ×u2c``, so ``e_D_U = B·∂m_c/∂θ`` (2×3) and ``e_D_W = B·∂m_c/∂φ`` (2×1).
+
+Degenerate geometry
+-------------------
+When the image of the line collapses — the line passes through (or within ``tol`` of) the camera
+centre, or lies in the camera's principal plane z = 0, so that ``ρ_n = sqrt(m_c1² + m_c2²)`` is at
+most ``tol · max(|m_c|, |d_c|)`` — the factor returns the constant error
+``[degenerate_residual_px, degenerate_residual_px]`` with zero Jacobians: finite, no information,
+and large enough that an outlier gate rejects the observation. Such evaluations are counted in
+:attr:`LineReprojectionBatch.degenerate_evaluations`. The factor measures distances to the
+*infinite* projected line and so is defined for a line behind the camera too (it returns that
+finite distance); keeping landmarks in front of the cameras is the job of the triangulation gates.
+
+Speed: one cache for many factors
+---------------------------------
+A ``gtsam.CustomFactor`` calls back into Python once per factor, and that call alone costs a few
+µs. To stay within a small multiple of it, factors made by one :class:`LineReprojectionBatch`
+share a cache: the first factor that finds the cache stale reads every variable of the batch
+from the ``gtsam.Values`` being evaluated, recomputes *all* factors touching a changed variable in
+one vectorised numpy pass, and every factor then only checks (exactly, with ``equals(…, 0)``) that
+its own three values are the ones the cache was computed at and copies its rows out. Results are
+therefore exactly those of evaluating each factor on its own; only the cost is shared.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import gtsam
+import numpy as np
+
+POSE_DOF = 6
+ROT3_DOF = 3
+ROT2_DOF = 1
+RESIDUAL_DIM = 2
+
+#: Default error (pixels, per endpoint) returned when the image of the line collapses.
+DEFAULT_DEGENERATE_RESIDUAL_PX = 1.0e3
+#: Default relative tolerance of the collapse test (see the module docstring).
+DEFAULT_DEGENERACY_TOL = 1.0e-9
+
+# Cache levels of a factor's row.
+_STALE, _ERROR, _JACOBIANS = 0, 1, 2
+
+
+def _check_calibration(calibration: gtsam.Cal3_S2) -> tuple[float, float, float, float]:
+    fx, fy, skew = calibration.fx(), calibration.fy(), calibration.skew()
+    cx, cy = calibration.px(), calibration.py()
+    if skew != 0.0:
+        raise ValueError(f"line reprojection factor: skew must be 0, got {skew}")
+    if not (math.isfinite(fx) and math.isfinite(fy) and fx > 0.0 and fy > 0.0):
+        raise ValueError(f"line reprojection factor: focal lengths must be > 0, got {fx}, {fy}")
+    if not (math.isfinite(cx) and math.isfinite(cy)):
+        raise ValueError(f"line reprojection factor: principal point not finite: {cx}, {cy}")
+    return fx, fy, cx, cy
+
+
+def _check_pixel(point_px: Sequence[float], what: str) -> tuple[float, float]:
+    arr = np.asarray(point_px, dtype=float).reshape(-1)
+    if arr.shape != (2,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"line reprojection factor: {what} must be 2 finite pixels, got {point_px}")
+    return float(arr[0]), float(arr[1])
+
+
+class _GrowingArray:
+    """A numpy array with amortised appends along axis 0 (``view`` is the filled part)."""
+
+    def __init__(self, row_shape: tuple[int, ...], dtype: type = np.float64, fill: float = 0.0):
+        self._fill = fill
+        self._data = np.full((16, *row_shape), fill, dtype=dtype)
+        self.size = 0
+
+    def append(self, row) -> int:
+        """Append ``row``; returns its index. Growth reallocates (old views go stale)."""
+        if self.size == len(self._data):
+            grown = np.full((2 * len(self._data), *self._data.shape[1:]), self._fill,
+                            dtype=self._data.dtype)
+            grown[: self.size] = self._data
+            self._data = grown
+        self._data[self.size] = row
+        self.size += 1
+        return self.size - 1
+
+    @property
+    def view(self) -> np.ndarray:
+        return self._data[: self.size]
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product of (3, n) component-major stacks (faster than ``np.cross`` on (n, 3))."""
+    return np.stack((a[1] * b[2] - a[2] * b[1],
+                     a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]))
+
+
+def line_reprojection_errors(
+    world_R_camera: np.ndarray,
+    world_t_camera: np.ndarray,
+    U: np.ndarray,
+    w_cos_sin: np.ndarray,
+    intrinsics_fx_fy_cx_cy: np.ndarray,
+    segments_px: np.ndarray,
+    *,
+    with_jacobians: bool = True,
+    degenerate_residual_px: float = DEFAULT_DEGENERATE_RESIDUAL_PX,
+    degeneracy_tol: float = DEFAULT_DEGENERACY_TOL,
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None, np.ndarray]:
+    """Evaluate ``n`` line reprojection errors (and Jacobians) at once; pure numpy.
+
+    Parameters
+    ----------
+    world_R_camera, world_t_camera
+        ``(n, 3, 3)`` and ``(n, 3)``: rotation and translation of T_world_camera.
+    U, w_cos_sin
+        ``(n, 3, 3)`` rotation matrices U and ``(n, 2)`` ``(cos, sin)`` of W.
+    intrinsics_fx_fy_cx_cy
+        ``(n, 4)`` pinhole intrinsics per factor.
+    segments_px
+        ``(n, 4)`` measured endpoints ``[u_start, v_start, u_end, v_end]``.
+
+    Returns
+    -------
+    e, e_D_pose, e_D_U, e_D_W, degenerate
+        ``(n, 2)`` errors; ``(n, 2, 6)``, ``(n, 2, 3)``, ``(n, 2, 1)`` Jacobians (``None`` unless
+        ``with_jacobians``) in GTSAM's tangent orders; ``(n,)`` bool mask of collapsed images.
+    """
+    # Internally component-major ((3, n), (3, 3, n)): numpy is fast on long inner axes.
+    R = np.ascontiguousarray(np.transpose(world_R_camera, (1, 2, 0)))
+    Uw = np.ascontiguousarray(np.transpose(U, (1, 2, 0)))
+    # Columns of U and the camera centre expressed in the camera's axes (Rᵀ·).
+    Uc = np.einsum("jin,jkn->kin", R, Uw)  # Uc[k] = Rᵀ u_k
+    tau = np.einsum("jin,nj->in", R, world_t_camera)
+    u1c, u2c, u3c = Uc[0], Uc[1], Uc[2]
+    c, s = w_cos_sin[:, 0], w_cos_sin[:, 1]
+    tau_x_u2c = _cross(tau, u2c)
+    m_c = c * u1c - s * tau_x_u2c
+    d_c = s * u2c
+
+    fx, fy, cx, cy = intrinsics_fx_fy_cx_cy.T
+    l1 = fy * m_c[0]
+    l2 = fx * m_c[1]
+    l3 = fx * fy * m_c[2] - fy * cx * m_c[0] - fx * cy * m_c[1]
+
+    rho_n = np.hypot(m_c[0], m_c[1])
+    scale = np.maximum(np.sqrt(np.einsum("in,in->n", m_c, m_c)),
+                       np.sqrt(np.einsum("in,in->n", d_c, d_c)))
+    degenerate = ~(rho_n > degeneracy_tol * scale)  # also catches NaN
+    rho = np.where(degenerate, 1.0, np.hypot(l1, l2))
+    inv_rho = 1.0 / rho
+
+    xs = segments_px[:, 0::2].T  # (2, n): u of start, end
+    ys = segments_px[:, 1::2].T
+    e = (xs * l1 + ys * l2 + l3) * inv_rho
+    e[:, degenerate] = degenerate_residual_px
+    if not with_jacobians:
+        return e.T, None, None, None, degenerate
+
+    # B = ∂e/∂m_c = ∂e/∂l · K_L, B[k] the row of endpoint k.
+    a1 = (xs - e * (l1 * inv_rho)) * inv_rho
+    a2 = (ys - e * (l2 * inv_rho)) * inv_rho
+    B = np.empty((RESIDUAL_DIM, 3, len(c)))
+    B[:, 0] = fy * (a1 - cx * inv_rho)
+    B[:, 1] = fx * (a2 - cy * inv_rho)
+    B[:, 2] = fx * fy * inv_rho
+
+    e_D_pose = np.empty((len(c), RESIDUAL_DIM, POSE_DOF))
+    for k in range(RESIDUAL_DIM):
+        e_D_pose[:, k, 0:3] = _cross(B[k], m_c).T  # B·[m_c]× (row-wise b × m_c)
+        e_D_pose[:, k, 3:6] = _cross(B[k], d_c).T  # B·[d_c]×
+    dm_D_theta = np.stack((-s * _cross(tau, u3c),  # columns ∂m_c/∂θ1, ∂θ2, ∂θ3
+                           -c * u3c,
+                           c * u2c + s * _cross(tau, u1c)), axis=1)
+    dm_D_phi = -s * u1c - c * tau_x_u2c
+    e_D_U = np.einsum("kin,ijn->nkj", B, dm_D_theta)
+    e_D_W = np.einsum("kin,in->nk", B, dm_D_phi)[:, :, None]
+    e_D_pose[degenerate] = 0.0
+    e_D_U[degenerate] = 0.0
+    e_D_W[degenerate] = 0.0
+    return e.T, e_D_pose, e_D_U, e_D_W, degenerate
+
+
+class LineReprojectionBatch:
+    """Makes line reprojection factors that share one evaluation cache (see the module docstring).
+
+    Create one batch per graph or iSAM2 instance and make all its line factors with
+    :meth:`factor`. A factor stays valid when the batch is shared with other graphs; sharing only
+    costs time (a refresh reads the variables of all active factors of the batch that are present
+    in the ``gtsam.Values`` being evaluated). Call :meth:`deactivate` for a factor removed from its
+    graph so that refreshes skip it.
+
+    Parameters
+    ----------
+    degenerate_residual_px
+        Error per endpoint returned when the image of the line collapses.
+    degeneracy_tol
+        Relative tolerance of the collapse test.
+    """
+
+    def __init__(
+        self,
+        degenerate_residual_px: float = DEFAULT_DEGENERATE_RESIDUAL_PX,
+        degeneracy_tol: float = DEFAULT_DEGENERACY_TOL,
+    ) -> None:
+        if not (math.isfinite(degenerate_residual_px) and degenerate_residual_px >= 0.0):
+            raise ValueError("degenerate_residual_px must be finite and >= 0")
+        self.degenerate_residual_px = float(degenerate_residual_px)
+        self.degeneracy_tol = float(degeneracy_tol)
+        #: Number of factor evaluations that met a collapsed line image.
+        self.degenerate_evaluations = 0
+        #: Number of cache refreshes (vectorised passes) so far.
+        self.refreshes = 0
+        #: Factor rows computed error-only, and with Jacobians, so far.
+        self.error_rows = 0
+        self.jacobian_rows = 0
+        # Variables: pose slots and line slots (a (u_key, w_key) pair), with the gtsam objects the
+        # cache was computed at and their numbers.
+        self._pose_slot: dict[int, int] = {}
+        self._pose_keys: list[int] = []
+        self._pose_obj: list[gtsam.Pose3 | None] = []
+        self._pose_T = _GrowingArray((4, 4))
+        self._line_slot: dict[tuple[int, int], int] = {}
+        self._line_keys: list[tuple[int, int]] = []
+        self._u_obj: list[gtsam.Rot3 | None] = []
+        self._w_obj: list[gtsam.Rot2 | None] = []
+        self._U = _GrowingArray((3, 3))
+        self._w_cs = _GrowingArray((2,))
+        # Factors.
+        self._f_pose = _GrowingArray((), dtype=np.int64)
+        self._f_line = _GrowingArray((), dtype=np.int64)
+        self._f_K = _GrowingArray((4,))
+        self._f_px = _GrowingArray((4,))
+        self._f_active = _GrowingArray((), dtype=np.bool_)
+        self._level = bytearray()  # per factor: _STALE, _ERROR or _JACOBIANS
+        self._e = _GrowingArray((RESIDUAL_DIM,))
+        self._J_pose = _GrowingArray((RESIDUAL_DIM, POSE_DOF))
+        self._J_u = _GrowingArray((RESIDUAL_DIM, ROT3_DOF))
+        self._J_w = _GrowingArray((RESIDUAL_DIM, ROT2_DOF))
+        # Per factor, views (error, e_D_pose, e_D_U, e_D_W) into the result arrays: a list lookup
+        # is cheaper than numpy indexing in the per-factor callback. Rebuilt when arrays grow.
+        self._rows: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def __len__(self) -> int:
+        return self._f_pose.size
+
+    # -- building -------------------------------------------------------------------------------
+
+    def factor(
+        self,
+        pose_key: int,
+        u_key: int,
+        w_key: int,
+        calibration: gtsam.Cal3_S2,
+        start_px: Sequence[float],
+        end_px: Sequence[float],
+        noise_model: gtsam.noiseModel.Base,
+    ) -> gtsam.CustomFactor:
+        """Make one line reprojection factor on (pose, U, W); see :func:`line_reprojection_factor`."""
+        fx, fy, cx, cy = _check_calibration(calibration)
+        start = _check_pixel(start_px, "start_px")
+        end = _check_pixel(end_px, "end_px")
+        if noise_model.dim() != RESIDUAL_DIM:
+            raise ValueError(f"line reprojection factor: noise model must be {RESIDUAL_DIM}-D, "
+                             f"got {noise_model.dim()}-D")
+        if len({pose_key, u_key, w_key}) != 3:
+            raise ValueError("line reprojection factor: pose, U and W keys must differ")
+
+        pose_slot = self._pose_slot.get(pose_key)
+        if pose_slot is None:
+            pose_slot = self._pose_slot[pose_key] = len(self._pose_keys)
+            self._pose_keys.append(pose_key)
+            self._pose_obj.append(None)
+            self._pose_T.append(np.eye(4))
+        line_slot = self._line_slot.get((u_key, w_key))
+        if line_slot is None:
+            line_slot = self._line_slot[(u_key, w_key)] = len(self._line_keys)
+            self._line_keys.append((u_key, w_key))
+            self._u_obj.append(None)
+            self._w_obj.append(None)
+            self._U.append(np.eye(3))
+            self._w_cs.append((1.0, 0.0))
+        index = self._f_pose.append(pose_slot)
+        self._f_line.append(line_slot)
+        self._f_K.append((fx, fy, cx, cy))
+        self._f_px.append((*start, *end))
+        self._f_active.append(True)
+        self._level.append(_STALE)
+        results = (self._e, self._J_pose, self._J_u, self._J_w)
+        capacity = len(self._e._data)
+        for arr in results:
+            arr.append(0.0)
+        if len(self._e._data) != capacity:  # reallocated: every view is stale
+            self._rows[:] = zip(*(arr.view for arr in results))
+        else:
+            self._rows.append(tuple(arr.view[index] for arr in results))
+        return gtsam.CustomFactor(noise_model, [pose_key, u_key, w_key],
+                                  self._callback(index, pose_key, u_key, w_key,
+                                                 pose_slot, line_slot))
+
+    def deactivate(self, index: int) -> None:
+        """Skip factor ``index`` (in creation order) in refreshes, e.g. after removing it from iSAM2.
+
+        A deactivated factor that is evaluated anyway is reactivated, so results stay correct.
+        """
+        self._f_active.view[index] = False
+        self._level[index] = _STALE
+
+    def clear_cache(self) -> None:
+        """Forget all cached evaluations (the factors stay valid)."""
+        self._level[:] = bytes(len(self._level))
+
+    # -- evaluation -----------------------------------------------------------------------------
+
+    def _callback(self, index, pose_key, u_key, w_key, pose_slot, line_slot):
+        # The hot path of every linearisation: keep it to list lookups and the exact checks.
+        refresh = self._refresh
+        level, rows = self._level, self._rows
+        pose_obj, u_obj, w_obj = self._pose_obj, self._u_obj, self._w_obj
+
+        def evaluate(this, values, H):  # noqa: ARG001 - signature fixed by gtsam.CustomFactor
+            world_T_camera = values.atPose3(pose_key)
+            U = values.atRot3(u_key)
+            W = values.atRot2(w_key)
+            need = _ERROR if H is None else _JACOBIANS
+            if not (level[index] >= need
+                    and world_T_camera.equals(pose_obj[pose_slot], 0.0)
+                    and U.equals(u_obj[line_slot], 0.0)
+                    and W.equals(w_obj[line_slot], 0.0)):
+                refresh(values, need, index)
+            e, e_D_pose, e_D_U, e_D_W = rows[index]
+            if H is not None:
+                H[0] = e_D_pose
+                H[1] = e_D_U
+                H[2] = e_D_W
+            return e
+
+        return evaluate
+
+    def _read_poses(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+        """Read every pose slot from ``values``; returns (present, changed) masks."""
+        present = np.zeros(len(self._pose_keys), dtype=bool)
+        slots, matrices = [], []
+        pose_obj = self._pose_obj
+        for slot, key in enumerate(self._pose_keys):
+            try:
+                world_T_camera = values.atPose3(key)
+            except RuntimeError:  # absent from these values, or not a Pose3 there
+                continue
+            pose_obj[slot] = world_T_camera  # equal or new: the cache now holds these values
+            slots.append(slot)
+            matrices.append(world_T_camera.matrix())
+        changed = np.zeros_like(present)
+        if slots:
+            present[slots] = True
+            matrices = np.array(matrices)
+            cached = self._pose_T.view
+            differs = np.any(matrices != cached[slots], axis=(1, 2))
+            changed_slots = np.asarray(slots)[differs]
+            cached[changed_slots] = matrices[differs]
+            changed[changed_slots] = True
+        return present, changed
+
+    def _read_lines(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+        """Read every line slot (U and W) from ``values``; returns (present, changed) masks."""
+        present = np.zeros(len(self._line_keys), dtype=bool)
+        slots, u_matrices, w_cos_sin = [], [], []
+        u_obj, w_obj = self._u_obj, self._w_obj
+        for slot, (u_key, w_key) in enumerate(self._line_keys):
+            try:
+                U = values.atRot3(u_key)
+                W = values.atRot2(w_key)
+            except RuntimeError:
+                continue
+            u_obj[slot] = U
+            w_obj[slot] = W
+            slots.append(slot)
+            u_matrices.append(U.matrix())
+            w_cos_sin.append((W.c(), W.s()))
+        changed = np.zeros_like(present)
+        if slots:
+            present[slots] = True
+            u_matrices, w_cos_sin = np.array(u_matrices), np.array(w_cos_sin)
+            cached_U, cached_w = self._U.view, self._w_cs.view
+            differs = (np.any(u_matrices != cached_U[slots], axis=(1, 2))
+                       | np.any(w_cos_sin != cached_w[slots], axis=1))
+            changed_slots = np.asarray(slots)[differs]
+            cached_U[changed_slots] = u_matrices[differs]
+            cached_w[changed_slots] = w_cos_sin[differs]
+            changed[changed_slots] = True
+        return present, changed
+
+    def _refresh(self, values: gtsam.Values, need: int, caller: int) -> None:
+        """Read all variables from ``values`` and recompute every factor touching a changed one."""
+        self.refreshes += 1
+        pose_present, pose_changed = self._read_poses(values)
+        line_present, line_changed = self._read_lines(values)
+        f_pose, f_line = self._f_pose.view, self._f_line.view
+        level = np.frombuffer(self._level, dtype=np.int8)  # a view: released on return
+        active = self._f_active.view
+        active[caller] = True
+        level[pose_changed[f_pose] | line_changed[f_line]] = _STALE
+        todo_mask = (level < need) & active & pose_present[f_pose] & line_present[f_line]
+        todo = np.flatnonzero(todo_mask)
+        if len(todo) == 0:
+            return
+        if len(todo) == len(level):  # everything (e.g. a new linearisation point): slice, no gather
+            todo = slice(None)
+        pose_T, U_arr, w_cs = self._pose_T.view, self._U.view, self._w_cs.view
+        T = pose_T[f_pose[todo]]
+        lines = f_line[todo]
+        with_jacobians = need == _JACOBIANS
+        e, e_D_pose, e_D_U, e_D_W, degenerate = line_reprojection_errors(
+            T[:, :3, :3], T[:, :3, 3], U_arr[lines], w_cs[lines], self._f_K.view[todo],
+            self._f_px.view[todo], with_jacobians=with_jacobians,
+            degenerate_residual_px=self.degenerate_residual_px,
+            degeneracy_tol=self.degeneracy_tol)
+        self.degenerate_evaluations += int(np.count_nonzero(degenerate))
+        if with_jacobians:
+            self.jacobian_rows += len(e)
+        else:
+            self.error_rows += len(e)
+        self._e.view[todo] = e
+        if with_jacobians:
+            self._J_pose.view[todo] = e_D_pose
+            self._J_u.view[todo] = e_D_U
+            self._J_w.view[todo] = e_D_W
+        level[todo] = need
+
+
+#: The batch used by :func:`line_reprojection_factor` when none is given.
+_DEFAULT_BATCH: LineReprojectionBatch | None = None
+
+
+def line_reprojection_factor(
+    pose_key: int,
+    u_key: int,
+    w_key: int,
+    calibration: gtsam.Cal3_S2,
+    start_px: Sequence[float],
+    end_px: Sequence[float],
+    noise_model: gtsam.noiseModel.Base,
+    batch: LineReprojectionBatch | None = None,
+) -> gtsam.CustomFactor:
+    """Make a factor on (T_world_camera, U, W) whose error is two signed pixel distances.
+
+    Parameters
+    ----------
+    pose_key, u_key, w_key
+        Keys of the ``gtsam.Pose3`` T_world_camera and of the line's ``gtsam.Rot3`` U and
+        ``gtsam.Rot2`` W (see :mod:`linebackend.factors.keys`).
+    calibration
+        ``gtsam.Cal3_S2`` with zero skew (``ValueError`` otherwise).
+    start_px, end_px
+        The detected segment's endpoints in pixels.
+    noise_model
+        A 2-D noise model (e.g. ``Isotropic.Sigma(2, σ)``, or ``Robust`` around one).
+    batch
+        The :class:`LineReprojectionBatch` whose cache the factor shares; by default a
+        module-wide batch. Make one batch per graph for long-running programs.
+
+    Returns
+    -------
+    gtsam.CustomFactor
+        Error ``[e_start, e_end]`` in pixels (unwhitened), Jacobians 2×6, 2×3, 2×1, computed only
+        when GTSAM asks for them.
+    """
+    global _DEFAULT_BATCH
+    if batch is None:
+        if _DEFAULT_BATCH is None:
+            _DEFAULT_BATCH = LineReprojectionBatch()
+        batch = _DEFAULT_BATCH
+    return batch.factor(pose_key, u_key, w_key, calibration, start_px, end_px, noise_model)

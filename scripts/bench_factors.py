@@ -1,0 +1,123 @@
+#!/usr/bin/env python
+"""Benchmark: our line factor against an empty CustomFactor and GTSAM's C++ point factor.
+
+All three graphs have the same number of factors on the same kind of variables (one Pose3 per
+camera, one landmark per factor's line or point), measured side by side in one run; the script
+prints the median µs per factor over repeats and the ratios. Two error-only numbers are given:
+``error (same values)`` re-evaluates one ``gtsam.Values`` (the cache is valid), ``error (new
+values)`` evaluates a freshly perturbed copy each time (what a Levenberg–Marquardt trial step does,
+so the cache must be refreshed every call).
+
+Usage: ``python scripts/bench_factors.py [--factors N] [--repeats R]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import gtsam
+import numpy as np
+
+from linebackend.factors.keys import line_u_key, line_w_key, pose_key
+from linebackend.factors.line_reprojection import LineReprojectionBatch
+
+POSE_DOF = 6
+
+
+def median_us_per_factor(fn, n_factors: int, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times) / n_factors * 1e6
+
+
+def build(n_factors: int, n_cameras: int, rng: np.random.Generator):
+    calibration = gtsam.Cal3_S2(458.6, 457.3, 0.0, 367.2, 248.4)
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+    values = gtsam.Values()
+    for i in range(n_cameras):
+        world_T_camera = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, 0.1, 3)),
+                                     np.array([0.2 * i, 0.0, 0.0]))
+        values.insert(pose_key(i), world_T_camera)
+    n_lines = n_factors // 10
+    for j in range(n_lines):
+        values.insert(line_u_key(j), gtsam.Rot3.Expmap(rng.normal(0, 1.0, 3)))
+        values.insert(line_w_key(j), gtsam.Rot2(rng.uniform(0.2, 1.3)))
+        values.insert(gtsam.symbol("l", j), gtsam.Point3(*rng.normal(0, 1, 2), 5.0))
+
+    batch = LineReprojectionBatch()
+    line_graph = gtsam.NonlinearFactorGraph()
+    empty_graph = gtsam.NonlinearFactorGraph()
+    point_graph = gtsam.NonlinearFactorGraph()
+    J_pose, J_u, J_w, zero_error = np.zeros((2, 6)), np.zeros((2, 3)), np.zeros((2, 1)), np.zeros(2)
+
+    def empty(this, v, H):
+        if H is not None:
+            H[0] = J_pose
+            H[1] = J_u
+            H[2] = J_w
+        return zero_error
+
+    for k in range(n_factors):
+        i, j = k % n_cameras, k % n_lines
+        start, end = rng.uniform(0, 480, 2), rng.uniform(0, 480, 2)
+        keys = (pose_key(i), line_u_key(j), line_w_key(j))
+        line_graph.add(batch.factor(*keys, calibration, start, end, noise))
+        empty_graph.add(gtsam.CustomFactor(noise, list(keys), empty))
+        point_graph.add(gtsam.GenericProjectionFactorCal3_S2(
+            gtsam.Point2(*start), noise, pose_key(i), gtsam.symbol("l", j), calibration))
+    return values, line_graph, empty_graph, point_graph
+
+
+def perturb(values: gtsam.Values, rng: np.random.Generator) -> gtsam.Values:
+    """A copy of ``values`` with every variable moved by a small random tangent step."""
+    delta = gtsam.VectorValues()
+    for key in values.keys():
+        dim = {"x": POSE_DOF, "u": 3, "w": 1, "l": 3}[chr(gtsam.Symbol(key).chr())]
+        delta.insert(key, rng.normal(0.0, 1e-3, dim))
+    return values.retract(delta)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--factors", type=int, default=6000)
+    parser.add_argument("--cameras", type=int, default=100)
+    parser.add_argument("--repeats", type=int, default=15)
+    args = parser.parse_args()
+    rng = np.random.default_rng(0)
+    values, line_graph, empty_graph, point_graph = build(args.factors, args.cameras, rng)
+    n = args.factors
+    perturbed = [perturb(values, rng) for _ in range(args.repeats + 1)]
+
+    rows = []
+    for name, graph in (("empty CustomFactor", empty_graph), ("line factor (ours)", line_graph),
+                        ("C++ point factor", point_graph)):
+        graph.linearize(values)  # warm up
+        lin = median_us_per_factor(lambda g=graph: g.linearize(values), n, args.repeats)
+        err = median_us_per_factor(lambda g=graph: g.error(values), n, args.repeats)
+        pending = iter(perturbed)
+        err_new = median_us_per_factor(lambda g=graph: g.error(next(pending)), n, args.repeats)
+        pending = iter(perturbed)
+        lin_new = median_us_per_factor(lambda g=graph: g.linearize(next(pending)), n, args.repeats)
+        rows.append((name, lin, lin_new, err, err_new))
+
+    base = rows[0]
+    point = rows[2]
+    print(f"{n} factors, {args.cameras} cameras, median of {args.repeats} runs; µs per factor\n")
+    header = ("", "linearize", "linearize(new)", "error", "error(new)")
+    print(f"{header[0]:<22}" + "".join(f"{h:>16}" for h in header[1:]))
+    for name, *numbers in rows:
+        print(f"{name:<22}" + "".join(f"{x:>16.2f}" for x in numbers))
+    print()
+    ours = rows[1]
+    for label, ref in (("empty CustomFactor", base), ("C++ point factor", point)):
+        ratios = [o / r for o, r in zip(ours[1:], ref[1:])]
+        print(f"{'ours / ' + label:<30}" + "".join(f"{x:>12.2f}x" for x in ratios))
+
+
+if __name__ == "__main__":
+    main()
