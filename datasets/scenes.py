@@ -199,7 +199,7 @@ def _panel(c: _SegmentCollector, base, along, normal, width, height) -> None:
 
 
 def _desk(c: _SegmentCollector, corner, along, normal, length=1.4, depth=0.7, height=0.75):
-    """Add a desk: the top as a thin slab (12 edges) and four legs."""
+    """Add a desk: the top and bottom outlines of its top slab, and four legs."""
     thickness = 0.04
     top = corner + (height - thickness) * _UP
     corners = [
@@ -210,8 +210,6 @@ def _desk(c: _SegmentCollector, corner, along, normal, length=1.4, depth=0.7, he
     ]
     for lift in (0.0, thickness):
         c.add_polygon([p + lift * _UP for p in corners])
-    for p in corners:
-        c.add(p, p + thickness * _UP)
     for p in corners:
         leg = corner + (p - top) * 0.95 + 0.025 * (along + normal)
         c.add(leg, leg + (height - thickness) * _UP)

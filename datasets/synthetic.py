@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+
 from linebackend.datasets.observation import (
     DEFAULT_ODOMETRY_SIGMA,
     POSE_DOF,
@@ -33,7 +34,6 @@ from linebackend.datasets.observation import (
 )
 from linebackend.datasets.scenes import SCENES, Scene, build_scene
 from linebackend.datasets.trajectories import TRAJECTORIES, build_trajectory
-
 from linebackend.types import EUROC_LIKE_CAMERA, Frame, GroundTruth, PinholeCamera, SegmentLogHeader
 
 __all__ = [

@@ -24,6 +24,7 @@ from collections.abc import Callable
 
 import gtsam
 import numpy as np
+
 from linebackend.datasets.scenes import Scene
 
 _WORLD_UP = np.array([0.0, 0.0, 1.0])
@@ -104,20 +105,21 @@ def loop(scene: Scene, frames: int) -> list[gtsam.Pose3]:
 
 
 def forward(scene: Scene, frames: int) -> list[gtsam.Pose3]:
-    """Walk straight along the long axis of the free space, looking ahead."""
+    """Walk straight along the long axis of the free space, looking ahead (a gentle weave)."""
     low, high = scene.free_space_min, scene.free_space_max
     centre = scene.free_space_centre
-    s = np.linspace(0.0, 1.0, frames)
-    lateral = 0.3 * np.sin(2 * math.pi * 1.3 * s)
+    s = np.linspace(0.0, 1.0, 400)
+    weave = 0.15 * np.sin(2 * math.pi * 1.3 * s)
     if high[0] - low[0] >= high[1] - low[1]:
-        x = low[0] + s * (high[0] - low[0])
-        y = centre[1] + lateral * 0.5 * (high[1] - low[1])
-        yaw = np.zeros(frames)
+        dense = np.column_stack(
+            [low[0] + s * (high[0] - low[0]), centre[1] + weave * 0.5 * (high[1] - low[1])]
+        )
     else:
-        y = low[1] + s * (high[1] - low[1])
-        x = centre[0] + lateral * 0.5 * (high[0] - low[0])
-        yaw = np.full(frames, math.pi / 2)
-    return _poses(scene, np.column_stack([x, y]), yaw, frames)
+        dense = np.column_stack(
+            [centre[0] + weave * 0.5 * (high[0] - low[0]), low[1] + s * (high[1] - low[1])]
+        )
+    xy, yaw = _along_path(dense, frames)
+    return _poses(scene, xy, yaw, frames)
 
 
 def lawnmower(scene: Scene, frames: int, rows: int = 4) -> list[gtsam.Pose3]:
