@@ -126,13 +126,16 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[0] * b[1] - a[1] * b[0]))
 
 
+#: Packed row layouts of :func:`line_reprojection_errors` (one row per factor).
+POSE_ROW = 12  # world_R_camera row-major (9), world_t_camera (3)
+LINE_ROW = 11  # U row-major (9), cos and sin of W (2)
+MEASUREMENT_ROW = 8  # fx, fy, cx, cy, u_start, v_start, u_end, v_end
+
+
 def line_reprojection_errors(
-    world_R_camera: np.ndarray,
-    world_t_camera: np.ndarray,
-    U: np.ndarray,
-    w_cos_sin: np.ndarray,
-    intrinsics_fx_fy_cx_cy: np.ndarray,
-    segments_px: np.ndarray,
+    pose_rows: np.ndarray,
+    line_rows: np.ndarray,
+    measurement_rows: np.ndarray,
     *,
     with_jacobians: bool = True,
     degenerate_residual_px: float = DEFAULT_DEGENERATE_RESIDUAL_PX,
@@ -142,14 +145,12 @@ def line_reprojection_errors(
 
     Parameters
     ----------
-    world_R_camera, world_t_camera
-        ``(n, 3, 3)`` and ``(n, 3)``: rotation and translation of T_world_camera.
-    U, w_cos_sin
-        ``(n, 3, 3)`` rotation matrices U and ``(n, 2)`` ``(cos, sin)`` of W.
-    intrinsics_fx_fy_cx_cy
-        ``(n, 4)`` pinhole intrinsics per factor.
-    segments_px
-        ``(n, 4)`` measured endpoints ``[u_start, v_start, u_end, v_end]``.
+    pose_rows
+        ``(n, 12)``: T_world_camera as its rotation (row-major) then translation.
+    line_rows
+        ``(n, 11)``: U (row-major) then ``(cos, sin)`` of W.
+    measurement_rows
+        ``(n, 8)``: ``fx, fy, cx, cy`` then the endpoints ``u_start, v_start, u_end, v_end`` (px).
 
     Returns
     -------
@@ -157,19 +158,23 @@ def line_reprojection_errors(
         ``(n, 2)`` errors; ``(n, 2, 6)``, ``(n, 2, 3)``, ``(n, 2, 1)`` Jacobians (``None`` unless
         ``with_jacobians``) in GTSAM's tangent orders; ``(n,)`` bool mask of collapsed images.
     """
-    # Internally component-major ((3, n), (3, 3, n)): numpy is fast on long inner axes.
-    R = np.ascontiguousarray(np.transpose(world_R_camera, (1, 2, 0)))
-    Uw = np.ascontiguousarray(np.transpose(U, (1, 2, 0)))
+    # Component-major inside ((3, n), (3, 3, n)): numpy is fast on long inner axes.
+    pose = np.ascontiguousarray(pose_rows.T)
+    line = np.ascontiguousarray(line_rows.T)
+    measurement = np.ascontiguousarray(measurement_rows.T)
+    R = pose[:9].reshape(3, 3, -1)  # R[i, j]: row i, column j
+    world_t_camera = pose[9:12]
+    Uw = line[:9].reshape(3, 3, -1)
+    c, s = line[9], line[10]
     # Columns of U and the camera centre expressed in the camera's axes (Rᵀ·).
     Uc = np.einsum("jin,jkn->kin", R, Uw)  # Uc[k] = Rᵀ u_k
-    tau = np.einsum("jin,nj->in", R, world_t_camera)
+    tau = np.einsum("jin,jn->in", R, world_t_camera)
     u1c, u2c, u3c = Uc[0], Uc[1], Uc[2]
-    c, s = w_cos_sin[:, 0], w_cos_sin[:, 1]
     tau_x_u2c = _cross(tau, u2c)
     m_c = c * u1c - s * tau_x_u2c
     d_c = s * u2c
 
-    fx, fy, cx, cy = intrinsics_fx_fy_cx_cy.T
+    fx, fy, cx, cy = measurement[:4]
     l1 = fy * m_c[0]
     l2 = fx * m_c[1]
     l3 = fx * fy * m_c[2] - fy * cx * m_c[0] - fx * cy * m_c[1]
@@ -181,8 +186,8 @@ def line_reprojection_errors(
     rho = np.where(degenerate, 1.0, np.hypot(l1, l2))
     inv_rho = 1.0 / rho
 
-    xs = segments_px[:, 0::2].T  # (2, n): u of start, end
-    ys = segments_px[:, 1::2].T
+    xs = measurement[4::2]  # (2, n): u of start, end
+    ys = measurement[5::2]
     e = (xs * l1 + ys * l2 + l3) * inv_rho
     e[:, degenerate] = degenerate_residual_px
     if not with_jacobians:
@@ -250,18 +255,16 @@ class LineReprojectionBatch:
         self._pose_slot: dict[int, int] = {}
         self._pose_keys: list[int] = []
         self._pose_obj: list[gtsam.Pose3 | None] = []
-        self._pose_T = _GrowingArray((4, 4))
+        self._pose_rows = _GrowingArray((POSE_ROW,))
         self._line_slot: dict[tuple[int, int], int] = {}
         self._line_keys: list[tuple[int, int]] = []
         self._u_obj: list[gtsam.Rot3 | None] = []
         self._w_obj: list[gtsam.Rot2 | None] = []
-        self._U = _GrowingArray((3, 3))
-        self._w_cs = _GrowingArray((2,))
+        self._line_rows = _GrowingArray((LINE_ROW,))
         # Factors.
         self._f_pose = _GrowingArray((), dtype=np.int64)
         self._f_line = _GrowingArray((), dtype=np.int64)
-        self._f_K = _GrowingArray((4,))
-        self._f_px = _GrowingArray((4,))
+        self._f_measurement = _GrowingArray((MEASUREMENT_ROW,))
         self._f_active = _GrowingArray((), dtype=np.bool_)
         self._level = bytearray()  # per factor: _STALE, _ERROR or _JACOBIANS
         self._e = _GrowingArray((RESIDUAL_DIM,))
@@ -302,19 +305,17 @@ class LineReprojectionBatch:
             pose_slot = self._pose_slot[pose_key] = len(self._pose_keys)
             self._pose_keys.append(pose_key)
             self._pose_obj.append(None)
-            self._pose_T.append(np.eye(4))
+            self._pose_rows.append(np.nan)  # never equal: read on first use
         line_slot = self._line_slot.get((u_key, w_key))
         if line_slot is None:
             line_slot = self._line_slot[(u_key, w_key)] = len(self._line_keys)
             self._line_keys.append((u_key, w_key))
             self._u_obj.append(None)
             self._w_obj.append(None)
-            self._U.append(np.eye(3))
-            self._w_cs.append((1.0, 0.0))
+            self._line_rows.append(np.nan)
         index = self._f_pose.append(pose_slot)
         self._f_line.append(line_slot)
-        self._f_K.append((fx, fy, cx, cy))
-        self._f_px.append((*start, *end))
+        self._f_measurement.append((fx, fy, cx, cy, *start, *end))
         self._f_active.append(True)
         self._level.append(_STALE)
         results = (self._e, self._J_pose, self._J_u, self._J_w)
@@ -381,21 +382,18 @@ class LineReprojectionBatch:
             pose_obj[slot] = world_T_camera  # equal or new: the cache now holds these values
             slots.append(slot)
             matrices.append(world_T_camera.matrix())
-        changed = np.zeros_like(present)
         if slots:
             present[slots] = True
             matrices = np.array(matrices)
-            cached = self._pose_T.view
-            differs = np.any(matrices != cached[slots], axis=(1, 2))
-            changed_slots = np.asarray(slots)[differs]
-            cached[changed_slots] = matrices[differs]
-            changed[changed_slots] = True
-        return present, changed
+            rows = np.concatenate((matrices[:, :3, :3].reshape(-1, 9), matrices[:, :3, 3]), axis=1)
+        else:
+            rows = np.empty((0, POSE_ROW))
+        return present, self._store_changed(self._pose_rows.view, present, slots, rows)
 
     def _read_lines(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
         """Read every line slot (U and W) from ``values``; returns (present, changed) masks."""
         present = np.zeros(len(self._line_keys), dtype=bool)
-        slots, u_matrices, w_cos_sin = [], [], []
+        slots, u_matrices, w_angles = [], [], []
         u_obj, w_obj = self._u_obj, self._w_obj
         for slot, (u_key, w_key) in enumerate(self._line_keys):
             try:
@@ -407,19 +405,27 @@ class LineReprojectionBatch:
             w_obj[slot] = W
             slots.append(slot)
             u_matrices.append(U.matrix())
-            w_cos_sin.append((W.c(), W.s()))
-        changed = np.zeros_like(present)
+            w_angles.append(W.theta())
         if slots:
             present[slots] = True
-            u_matrices, w_cos_sin = np.array(u_matrices), np.array(w_cos_sin)
-            cached_U, cached_w = self._U.view, self._w_cs.view
-            differs = (np.any(u_matrices != cached_U[slots], axis=(1, 2))
-                       | np.any(w_cos_sin != cached_w[slots], axis=1))
+            w_angles = np.array(w_angles)
+            rows = np.concatenate((np.array(u_matrices).reshape(-1, 9), np.cos(w_angles)[:, None],
+                                   np.sin(w_angles)[:, None]), axis=1)
+        else:
+            rows = np.empty((0, LINE_ROW))
+        return present, self._store_changed(self._line_rows.view, present, slots, rows)
+
+    @staticmethod
+    def _store_changed(cache: np.ndarray, present: np.ndarray, slots: list[int],
+                       rows: np.ndarray) -> np.ndarray:
+        """Write the ``rows`` read for ``slots`` into ``cache``; return the mask of changed slots."""
+        changed = np.zeros_like(present)
+        if slots:
+            differs = np.any(rows != cache[slots], axis=1)  # NaN rows always differ
             changed_slots = np.asarray(slots)[differs]
-            cached_U[changed_slots] = u_matrices[differs]
-            cached_w[changed_slots] = w_cos_sin[differs]
+            cache[changed_slots] = rows[differs]
             changed[changed_slots] = True
-        return present, changed
+        return changed
 
     def _refresh(self, values: gtsam.Values, need: int, caller: int) -> None:
         """Read all variables from ``values`` and recompute every factor touching a changed one."""
@@ -437,13 +443,10 @@ class LineReprojectionBatch:
             return
         if len(todo) == len(level):  # everything (e.g. a new linearisation point): slice, no gather
             todo = slice(None)
-        pose_T, U_arr, w_cs = self._pose_T.view, self._U.view, self._w_cs.view
-        T = pose_T[f_pose[todo]]
-        lines = f_line[todo]
         with_jacobians = need == _JACOBIANS
         e, e_D_pose, e_D_U, e_D_W, degenerate = line_reprojection_errors(
-            T[:, :3, :3], T[:, :3, 3], U_arr[lines], w_cs[lines], self._f_K.view[todo],
-            self._f_px.view[todo], with_jacobians=with_jacobians,
+            self._pose_rows.view[f_pose[todo]], self._line_rows.view[f_line[todo]],
+            self._f_measurement.view[todo], with_jacobians=with_jacobians,
             degenerate_residual_px=self.degenerate_residual_px,
             degeneracy_tol=self.degeneracy_tol)
         self.degenerate_evaluations += int(np.count_nonzero(degenerate))

@@ -3,10 +3,10 @@
 
 All three graphs have the same number of factors on the same kind of variables (one Pose3 per
 camera, one landmark per factor's line or point), measured side by side in one run; the script
-prints the median µs per factor over repeats and the ratios. Two error-only numbers are given:
-``error (same values)`` re-evaluates one ``gtsam.Values`` (the cache is valid), ``error (new
-values)`` evaluates a freshly perturbed copy each time (what a Levenberg–Marquardt trial step does,
-so the cache must be refreshed every call).
+prints the median µs per factor over repeats and the ratios. ``linearize`` and ``error`` evaluate
+the same ``gtsam.Values`` again (for our factor the cache is then valid: only the per-factor
+checks run); the ``(new)`` columns evaluate a freshly perturbed copy each time, as every
+Levenberg–Marquardt iteration and trial step does, so our cache is refreshed on every call.
 
 Usage: ``python scripts/bench_factors.py [--factors N] [--repeats R]``
 """
@@ -24,15 +24,6 @@ from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.factors.line_reprojection import LineReprojectionBatch
 
 POSE_DOF = 6
-
-
-def median_us_per_factor(fn, n_factors: int, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times) / n_factors * 1e6
 
 
 def build(n_factors: int, n_cameras: int, rng: np.random.Generator):
@@ -86,38 +77,46 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--factors", type=int, default=6000)
     parser.add_argument("--cameras", type=int, default=100)
-    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--repeats", type=int, default=21)
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     values, line_graph, empty_graph, point_graph = build(args.factors, args.cameras, rng)
     n = args.factors
     perturbed = [perturb(values, rng) for _ in range(args.repeats + 1)]
 
-    rows = []
-    for name, graph in (("empty CustomFactor", empty_graph), ("line factor (ours)", line_graph),
-                        ("C++ point factor", point_graph)):
+    graphs = {"empty CustomFactor": empty_graph, "line factor (ours)": line_graph,
+              "C++ point factor": point_graph}
+    columns = ("linearize", "error", "linearize(new)", "error(new)")
+    # Interleaved: in every repeat each graph runs each case back to back, so load on this
+    # shared machine hits all of them alike; ratios are medians of per-repeat ratios.
+    samples = {name: {c: [] for c in columns} for name in graphs}
+    for graph in graphs.values():
         graph.linearize(values)  # warm up
-        lin = median_us_per_factor(lambda g=graph: g.linearize(values), n, args.repeats)
-        err = median_us_per_factor(lambda g=graph: g.error(values), n, args.repeats)
-        pending = iter(perturbed)
-        err_new = median_us_per_factor(lambda g=graph: g.error(next(pending)), n, args.repeats)
-        pending = iter(perturbed)
-        lin_new = median_us_per_factor(lambda g=graph: g.linearize(next(pending)), n, args.repeats)
-        rows.append((name, lin, lin_new, err, err_new))
+    for r in range(args.repeats):
+        new_values = perturbed[r]
+        for name, graph in graphs.items():
+            cases = {"linearize": lambda g=graph: g.linearize(values),
+                     "error": lambda g=graph: g.error(values),
+                     "linearize(new)": lambda g=graph, v=new_values: g.linearize(v),
+                     "error(new)": lambda g=graph, v=perturbed[r + 1]: g.error(v)}
+            for column in columns:
+                start = time.perf_counter()
+                cases[column]()
+                samples[name][column].append((time.perf_counter() - start) / n * 1e6)
 
-    base = rows[0]
-    point = rows[2]
-    print(f"{n} factors, {args.cameras} cameras, median of {args.repeats} runs; µs per factor\n")
-    header = ("", "linearize", "linearize(new)", "error", "error(new)")
-    print(f"{header[0]:<22}" + "".join(f"{h:>16}" for h in header[1:]))
-    for name, *numbers in rows:
-        print(f"{name:<22}" + "".join(f"{x:>16.2f}" for x in numbers))
+    print(f"{n} factors, {args.cameras} cameras, {args.repeats} interleaved repeats; "
+          "median µs per factor\n")
+    print(f"{'':<22}" + "".join(f"{c:>16}" for c in columns))
+    for name in graphs:
+        print(f"{name:<22}" + "".join(f"{statistics.median(samples[name][c]):>16.2f}"
+                                      for c in columns))
     print()
-    ours = rows[1]
-    for label, ref in (("empty CustomFactor", base), ("C++ point factor", point)):
-        ratios = [o / r for o, r in zip(ours[1:], ref[1:])]
-        print(f"{'ours / ' + label:<30}" + "".join(f"{x:>12.2f}x" for x in ratios))
-
+    ours = samples["line factor (ours)"]
+    for reference in ("empty CustomFactor", "C++ point factor"):
+        ratios = [statistics.median(o / b for o, b in zip(ours[c], samples[reference][c]))
+                  for c in columns]
+        print(f"{'ours / ' + reference:<30}" + "".join(f"{x:>11.2f}x" for x in ratios))
+    print("\ntargets: linearize <= 3x and error <= 4x the empty CustomFactor")
 
 if __name__ == "__main__":
     main()
