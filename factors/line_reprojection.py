@@ -354,17 +354,16 @@ class LineReprojectionBatch:
             world_T_camera = values.atPose3(pose_key)
             U = values.atRot3(u_key)
             W = values.atRot2(w_key)
-            need = _ERROR if H is None else _JACOBIANS
-            if not (level[index] >= need
-                    and world_T_camera.equals(pose_obj[pose_slot], 0.0)
-                    and U.equals(u_obj[line_slot], 0.0)
-                    and W.equals(w_obj[line_slot], 0.0)):
-                refresh(values, need, index)
-            e, e_D_pose, e_D_U, e_D_W = rows[index]
-            if H is not None:
-                H[0] = e_D_pose
-                H[1] = e_D_U
-                H[2] = e_D_W
+            cached = (world_T_camera.equals(pose_obj[pose_slot], 0.0)
+                      and U.equals(u_obj[line_slot], 0.0)
+                      and W.equals(w_obj[line_slot], 0.0)) if level[index] else False
+            if H is None:  # error only
+                if not cached:
+                    refresh(values, _ERROR, index)
+                return rows[index][0]
+            if not (cached and level[index] == _JACOBIANS):
+                refresh(values, _JACOBIANS, index)
+            e, H[0], H[1], H[2] = rows[index]
             return e
 
         return evaluate
