@@ -24,8 +24,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: Coordinates of a 3D point.
-POINT_DIM = 3
+#: The trajectory that suits each scene (a key of ``TRAJECTORIES``).
+DEFAULT_TRAJECTORIES: dict[str, str] = {
+    "corridor": "forward",
+    "room": "loop",
+    "street": "loop",
+    "clutter": "loop",
+}
 
 
 @dataclass(frozen=True, eq=False)
@@ -293,7 +298,7 @@ def corridor(size: int | None, rng: np.random.Generator) -> Scene:
         x += 2.5
     free_low = [min(1.5, length / 4), -0.35, 1.45]
     free_high = [max(length - 1.5, 3 * length / 4), 0.35, 1.65]
-    return c.build("corridor", free_low, free_high, "forward")
+    return c.build("corridor", free_low, free_high, DEFAULT_TRAJECTORIES["corridor"])
 
 
 _MIN_ROOM_AREA_M2 = 12.0
@@ -322,7 +327,7 @@ def room(size: int | None, rng: np.random.Generator) -> Scene:
     margin = min(1.6, 0.3 * extent_y)
     free_low = [margin, margin, 1.4]
     free_high = [extent_x - margin, extent_y - margin, 1.7]
-    return c.build("room", free_low, free_high, "loop")
+    return c.build("room", free_low, free_high, DEFAULT_TRAJECTORIES["room"])
 
 
 def _room_segments(area: float, rng: np.random.Generator):
@@ -450,7 +455,7 @@ def street(size: int | None, rng: np.random.Generator) -> Scene:
         c.add([x_dash, 0.0, 0.005], [x_dash + 3.0, 0.0, 0.005])
     free_low = [min(4.0, length / 4), -2.5, 1.4]
     free_high = [max(length - 4.0, 3 * length / 4), 2.5, 1.7]
-    return c.build("street", free_low, free_high, "loop")
+    return c.build("street", free_low, free_high, DEFAULT_TRAJECTORIES["street"])
 
 
 def clutter(size: int | None, rng: np.random.Generator) -> Scene:
@@ -479,7 +484,7 @@ def clutter(size: int | None, rng: np.random.Generator) -> Scene:
         if inside.any():
             continue
         c.add(p, q)
-    return c.build("clutter", free_low, free_high, "loop")
+    return c.build("clutter", free_low, free_high, DEFAULT_TRAJECTORIES["clutter"])
 
 
 #: A scene builder: ``builder(size, rng) -> Scene``; ``size=None`` means the default size.
