@@ -431,9 +431,7 @@ class SegmentLogReader:
                 try:
                     obj = _loads(text)
                 except ValueError as exc:
-                    if following is None and not ends_with_newline and "non-finite" not in str(
-                        exc
-                    ):
+                    if following is None and not ends_with_newline and "non-finite" not in str(exc):
                         self._warn(
                             f"{self.path.name}:{line_number}: truncated last line ignored "
                             f"(the recorder may have stopped); {self._count} frames kept"
@@ -455,9 +453,7 @@ class SegmentLogReader:
             if frame_number == self._last_frame:
                 raise where.error(f"frame {frame_number} repeated")
             if frame_number < self._last_frame:
-                raise where.error(
-                    f"frame {frame_number} out of order (after {self._last_frame})"
-                )
+                raise where.error(f"frame {frame_number} out of order (after {self._last_frame})")
         first = self._last_frame is None
         stamp = _finite(_require(obj, "stamp", "the frame", where), "stamp", where)
         world_T_camera = None
@@ -511,14 +507,14 @@ class SegmentLogReader:
                     f"{what}: track id {track_id} is negative (only {UNASSOCIATED_TRACK_ID} "
                     "= not associated is allowed)"
                 )
-            x1, y1, x2, y2 = (
-                _finite(v, f"{what}[{i + 1}]", where) for i, v in enumerate(row[1:])
-            )
+            x1, y1, x2, y2 = (_finite(v, f"{what}[{i + 1}]", where) for i, v in enumerate(row[1:]))
             if math.hypot(x2 - x1, y2 - y1) <= ZERO_LENGTH_PX:
                 self.skipped.zero_length += 1
                 continue
             if not (
-                low <= x1 <= high_x and low <= x2 <= high_x and low <= y1 <= high_y
+                low <= x1 <= high_x
+                and low <= x2 <= high_x
+                and low <= y1 <= high_y
                 and low <= y2 <= high_y
             ):
                 self.skipped.outside_image += 1
@@ -624,9 +620,7 @@ def write_groundtruth(path: str | os.PathLike, gt: GroundTruth) -> None:
     doc = groundtruth_to_json(gt)
 
     def lines() -> Iterator[str]:
-        yield (
-            "{" + f'"format": "{GROUNDTRUTH_FORMAT}", "version": {GROUNDTRUTH_VERSION},\n'
-        )
+        yield ("{" + f'"format": "{GROUNDTRUTH_FORMAT}", "version": {GROUNDTRUTH_VERSION},\n')
         yield ' "poses": [\n'
         yield from _joined(doc["poses"])
         yield " ],\n"
