@@ -18,13 +18,23 @@ two smallest right singular vectors of the ``(n, 4)`` matrix after centring and 
 world on the camera centres (for conditioning). The two null vectors are homogeneous points
 ``A, B`` spanning the line: ``d = A_w B_xyz − B_w A_xyz``, ``m = A_xyz × B_xyz``.
 
+The linear solution is then refined by a few Gauss–Newton steps on the endpoint distances
+(poses fixed, :func:`refine_line`): the algebraic SVD solution weighs every plane alike and is
+poor for short segments (measured on the room scene at σ = 1 px: median direction error 24° at
+the first passing view count without refinement).
+
 Gates (:class:`TriangulationConfig`), in order: at least ``min_views`` distinct views; the
 largest angle between two observation planes at least ``min_plane_angle_deg`` (limap uses 1°;
 a line parallel to the motion has all its planes equal); every observation's worst endpoint
 distance to the reprojected line at most ``max_reprojection_px`` — the worst observation is
 dropped and the line re-triangulated while at most ``max_rejected_fraction`` of the views are
-dropped (wrong associations); the points of the line on the endpoint rays in front of every
-inlier camera by at least ``min_depth_m``.
+dropped (wrong associations); the first-order uncertainty of the line (:func:`line_uncertainty`,
+σ = ``pixel_sigma`` per endpoint, poses fixed) small enough: direction σ at most
+``max_direction_sigma_deg`` and perpendicular position σ at most ``max_position_sigma_ratio``
+times the line's distance to the cameras — the 1° plane-angle gate alone let through lines 25°
+off (median) on the room scene, because short segments at 1 px noise barely constrain the
+plane; with 2° / 0.1 the median initial error is about 1°, 90 % below 3.4°; last, the points
+of the line on the endpoint rays in front of every inlier camera by at least ``min_depth_m``.
 """
 
 from __future__ import annotations
@@ -35,8 +45,43 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from linebackend.factors import line_reprojection as _line_reprojection
+from linebackend.geometry import orthonormal_from_plucker, plucker_D_orthonormal
+
 #: Number of pixel coordinates of a segment, [x1, y1, x2, y2].
 SEGMENT_DIM = 4
+
+
+def line_reprojection_errors(
+    world_R_camera: np.ndarray,
+    world_t_camera: np.ndarray,
+    U: np.ndarray,  # noqa: N803
+    w_cos_sin: np.ndarray,
+    intrinsics_fx_fy_cx_cy: np.ndarray,
+    segments_px: np.ndarray,
+    *,
+    with_jacobians: bool = True,
+):
+    """Vectorised errors and Jacobians of the line reprojection factor (same numbers as the factor).
+
+    Adapter around :func:`linebackend.factors.line_reprojection.line_reprojection_errors`
+    taking ``(n, 3, 3)`` rotations, ``(n, 3)`` translations, ``(n, 3, 3)`` U, ``(n, 2)``
+    (cos, sin) of W, ``(n, 4)`` intrinsics and ``(n, 4)`` segments. Returns
+    ``(e (n, 2), e_D_pose, e_D_U, e_D_W, degenerate)``.
+    """
+    n = len(segments_px)
+    pose_rows = np.empty((n, 12))
+    pose_rows[:, :9] = np.broadcast_to(world_R_camera, (n, 3, 3)).reshape(n, 9)
+    pose_rows[:, 9:] = world_t_camera
+    line_rows = np.empty((n, 11))
+    line_rows[:, :9] = np.broadcast_to(U, (n, 3, 3)).reshape(n, 9)
+    line_rows[:, 9:] = w_cos_sin
+    measurement_rows = np.empty((n, 8))
+    measurement_rows[:, :4] = intrinsics_fx_fy_cx_cy
+    measurement_rows[:, 4:] = segments_px
+    return _line_reprojection.line_reprojection_errors(
+        pose_rows, line_rows, measurement_rows, with_jacobians=with_jacobians
+    )
 
 
 class TriangulationStatus(enum.Enum):
@@ -47,6 +92,7 @@ class TriangulationStatus(enum.Enum):
     SMALL_ANGLE = "small_angle"
     DEGENERATE = "degenerate"
     LARGE_ERROR = "large_error"
+    UNCERTAIN = "uncertain"
     NEGATIVE_DEPTH = "negative_depth"
 
 
@@ -64,6 +110,10 @@ class TriangulationConfig:
     max_reprojection_px: float = 5.0
     min_depth_m: float = 0.05
     max_rejected_fraction: float = 0.34
+    refine_iterations: int = 3
+    pixel_sigma: float = 1.0
+    max_direction_sigma_deg: float = 2.0
+    max_position_sigma_ratio: float = 0.1
 
 
 @dataclass(frozen=True, eq=False)
@@ -121,23 +171,22 @@ def max_plane_angle_deg(normals: np.ndarray) -> float:
     return math.degrees(math.acos(min(1.0, float(cosines.min()))))
 
 
-def line_from_planes_svd(planes: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+def line_from_planes_svd(planes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares line (d, m = p × d, |d| = 1) of ≥ 2 planes ``[n, w]`` (world).
 
-    Returns the line and the ratio of the second-smallest to the third-smallest singular value
-    (small means a well-defined 2-D null space). NaNs when the line is at infinity.
+    The two right singular vectors of the smallest singular values are homogeneous points
+    ``A, B`` spanning the line. NaNs when the line is at infinity.
     """
     planes = np.asarray(planes, dtype=float)
-    _, _, vt = np.linalg.svd(planes, full_matrices=True)
-    a, b = vt[-2], vt[-1]
+    # The 4×4 normal matrix has the same right singular vectors and is cheaper for many rows.
+    _, vecs = np.linalg.eigh(planes.T @ planes)
+    a, b = vecs[:, 1], vecs[:, 0]
     d = a[3] * b[:3] - b[3] * a[:3]
     m = np.cross(a[:3], b[:3])
     norm = float(np.linalg.norm(d))
     if norm < 1e-12:
-        return np.full(3, np.nan), np.full(3, np.nan), math.inf
-    singular = np.linalg.svd(planes, compute_uv=False)
-    ratio = float(singular[-2] / singular[-3]) if len(singular) >= 3 and singular[-3] > 0 else 0.0
-    return d / norm, m / norm, ratio
+        return np.full(3, np.nan), np.full(3, np.nan)
+    return d / norm, m / norm
 
 
 def _conditioned_line(
@@ -146,7 +195,7 @@ def _conditioned_line(
     """Triangulate in the frame X' = (X − centre)/scale, return the line in the world."""
     conditioned = planes.copy()
     conditioned[:, 3] = (planes[:, 3] + planes[:, :3] @ centre) / scale
-    d, m_scaled, _ = line_from_planes_svd(conditioned)
+    d, m_scaled = line_from_planes_svd(conditioned)
     return d, scale * m_scaled + np.cross(centre, d)
 
 
@@ -210,6 +259,113 @@ def endpoint_points_on_line(
     return lambdas, depths
 
 
+def line_errors_and_jacobian(
+    K: np.ndarray,  # noqa: N803
+    world_R_camera: np.ndarray,
+    world_t_camera: np.ndarray,
+    segments_px: np.ndarray,
+    rot_u: np.ndarray,
+    w: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Endpoint distances ``(n, 2)`` and their Jacobian ``(n, 2, 4)`` w.r.t. the line's tangent.
+
+    The line is ``(U, w)`` (``d = w2 u2``, ``m = w1 u1``), the tangent [θ (3), φ (1)] of the
+    update ``U·Exp(θ)``, ``W·R(φ)``; poses fixed. Chain: ``m_c = Rᵀ (m − t × d)``,
+    ``l = K⁻ᵀ m_c``, ``e_k = x_k·l / |l_12|``, ``∂e_k/∂l = (x_k − e_k (l1, l2, 0)/ρ)/ρ``.
+    """
+    segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
+    n = len(segments)
+    u = np.asarray(rot_u, dtype=float)
+    d = w[1] * u[:, 1]
+    m = w[0] * u[:, 0]
+    K_inv = np.linalg.inv(K)  # noqa: N806
+    t = np.asarray(world_t_camera, dtype=float)
+    Rt = np.transpose(world_R_camera, (0, 2, 1))  # noqa: N806 - camera_R_world
+    m_c = np.einsum("nij,nj->ni", Rt, m - np.cross(t, d))
+    lines = m_c @ K_inv  # rows of (K⁻ᵀ m_c)ᵀ
+    rho = np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-300)
+    x = np.empty((n, 2, 3))
+    x[:, 0, :2] = segments[:, :2]
+    x[:, 1, :2] = segments[:, 2:]
+    x[:, :, 2] = 1.0
+    e = np.einsum("nki,ni->nk", x, lines) / rho[:, None]
+    de_dl = x.copy()
+    de_dl[:, :, :2] -= e[:, :, None] * (lines[:, None, :2] / rho[:, None, None])
+    de_dl /= rho[:, None, None]
+    de_dmc = de_dl @ K_inv.T  # l = K⁻ᵀ m_c
+    skew_t = np.zeros((n, 3, 3))
+    skew_t[:, 0, 1], skew_t[:, 0, 2], skew_t[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+    skew_t -= np.transpose(skew_t, (0, 2, 1))
+    dmc_dd = -Rt @ skew_t
+    jac_dm = plucker_D_orthonormal(u, w)  # rows [d; m]
+    dmc_dtangent = dmc_dd @ jac_dm[:3] + Rt @ jac_dm[3:]
+    return e, de_dmc @ dmc_dtangent
+
+
+def _rodrigues(theta: np.ndarray) -> np.ndarray:
+    angle = float(np.linalg.norm(theta))
+    k = np.array(
+        [[0.0, -theta[2], theta[1]], [theta[2], 0.0, -theta[0]], [-theta[1], theta[0], 0.0]]
+    )
+    if angle < 1e-12:
+        return np.eye(3) + k
+    return np.eye(3) + math.sin(angle) / angle * k + (1.0 - math.cos(angle)) / angle**2 * (k @ k)
+
+
+def refine_line(
+    K: np.ndarray,  # noqa: N803
+    world_R_camera: np.ndarray,
+    world_t_camera: np.ndarray,
+    segments_px: np.ndarray,
+    d: np.ndarray,
+    m: np.ndarray,
+    iterations: int = 5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss–Newton on the endpoint distances (poses fixed), on the orthonormal manifold.
+
+    Works in the frame centred on the camera centroid; returns (d, m = p × d), |d| = 1, in the
+    world. Stops early when the step is below 1e-12; keeps the input if a step increases the
+    cost.
+    """
+    rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
+    centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
+    segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
+    origin = centres.mean(axis=0)
+    local = centres - origin
+    rot_u, w = orthonormal_from_plucker(d, np.asarray(m) - np.cross(origin, d), klein_tol=1e-6)
+    phi = math.atan2(w[1], w[0])
+
+    def evaluate(rot_u, phi):
+        return line_errors_and_jacobian(
+            K, rotations, local, segments, rot_u, np.array([math.cos(phi), math.sin(phi)])
+        )
+
+    e, jac = evaluate(rot_u, phi)
+    cost = float(np.sum(e * e))
+    for _ in range(iterations):
+        jac = jac.reshape(-1, 4)
+        try:
+            step = -np.linalg.solve(jac.T @ jac + 1e-9 * np.eye(4), jac.T @ e.reshape(-1))
+        except np.linalg.LinAlgError:
+            break
+        new_u = rot_u @ _rodrigues(step[:3])
+        new_phi = phi + step[3]
+        e_new, jac_new = evaluate(new_u, new_phi)
+        new_cost = float(np.sum(e_new * e_new))
+        if not new_cost <= cost:
+            break
+        rot_u, phi, e, jac, cost = new_u, new_phi, e_new, jac_new, new_cost
+        if np.linalg.norm(step) < 1e-12:
+            break
+    d_out = math.sin(phi) * rot_u[:, 1]
+    m_local = math.cos(phi) * rot_u[:, 0]
+    norm = float(np.linalg.norm(d_out))
+    if norm < 1e-12:
+        return np.asarray(d, float), np.asarray(m, float)
+    d_out, m_local = d_out / norm, m_local / norm
+    return d_out, m_local + np.cross(origin, d_out)
+
+
 def triangulate_line(
     K: np.ndarray,  # noqa: N803
     world_R_camera: np.ndarray,
@@ -250,10 +406,34 @@ def triangulate_line(
     centre = centres.mean(axis=0)
     scale = max(float(np.max(np.linalg.norm(centres - centre, axis=1))), 1e-3)
     max_rejected = int(math.floor(config.max_rejected_fraction * n))
+
+    def uncertain(d, m) -> bool:
+        u = line_uncertainty(
+            K, rotations[inliers], centres[inliers], segments[inliers], d, m, config.pixel_sigma
+        )
+        return not (
+            u.direction_sigma_deg <= config.max_direction_sigma_deg
+            and u.position_sigma_m
+            <= config.max_position_sigma_ratio * max(u.distance_m, config.min_depth_m)
+        )
+
+    d, m = _conditioned_line(planes, centre, scale)
+    if not np.all(np.isfinite(d)):
+        return result(TriangulationStatus.DEGENERATE, angle=angle)
+    # The uncertainty hardly depends on the exact line: test it before the costlier refinement.
+    if uncertain(d, m):
+        return result(TriangulationStatus.UNCERTAIN, d, m, angle)
     while True:
-        d, m = _conditioned_line(planes[inliers], centre, scale)
-        if not np.all(np.isfinite(d)):
-            return result(TriangulationStatus.DEGENERATE, angle=angle)
+        if config.refine_iterations > 0:
+            d, m = refine_line(
+                K,
+                rotations[inliers],
+                centres[inliers],
+                segments[inliers],
+                d,
+                m,
+                config.refine_iterations,
+            )
         errors = np.max(
             np.abs(reprojection_errors_px(K, rotations, centres, segments, d, m)), axis=1
         )
@@ -267,6 +447,11 @@ def triangulate_line(
         angle = max_plane_angle_deg(planes[inliers, :3])
         if angle < config.min_plane_angle_deg:
             return result(TriangulationStatus.SMALL_ANGLE, d, m, angle)
+        d, m = _conditioned_line(planes[inliers], centre, scale)
+        if not np.all(np.isfinite(d)):
+            return result(TriangulationStatus.DEGENERATE, angle=angle)
+    if not inliers.all() and uncertain(d, m):
+        return result(TriangulationStatus.UNCERTAIN, d, m, angle)
     lambdas, depths = endpoint_points_on_line(
         K, rotations[inliers], centres[inliers], segments[inliers], d, m
     )
@@ -275,3 +460,63 @@ def triangulate_line(
     p0 = np.cross(d, m)
     extent = np.array([p0 + lambdas.min() * d, p0 + lambdas.max() * d])
     return result(TriangulationStatus.OK, d, m, angle, extent)
+
+
+@dataclass(frozen=True)
+class LineUncertainty:
+    """First-order uncertainty of a triangulated line with the poses held fixed.
+
+    ``covariance`` is the 4×4 covariance in the orthonormal tangent [θ (3), φ (1)] of the line
+    expressed about ``origin`` (the centroid of the camera centres); ``direction_sigma_deg`` the
+    largest standard deviation of the unit direction, ``position_sigma_m`` the largest standard
+    deviation of the line's point closest to ``origin``, perpendicular to the line, and
+    ``distance_m`` the distance of the line to ``origin``.
+    """
+
+    covariance: np.ndarray
+    direction_sigma_deg: float
+    position_sigma_m: float
+    distance_m: float
+
+
+def line_uncertainty(
+    K: np.ndarray,  # noqa: N803
+    world_R_camera: np.ndarray,
+    world_t_camera: np.ndarray,
+    segments_px: np.ndarray,
+    d: np.ndarray,
+    m: np.ndarray,
+    pixel_sigma: float,
+) -> LineUncertainty:
+    """Propagate ``pixel_sigma`` through the reprojection Jacobians (Gauss–Newton, poses fixed).
+
+    In the frame centred on the camera centroid c, with ``U = [u1, u2, u3]`` and
+    ``(w1, w2) = (cos, sin) W``, the unit direction moves by ``θ1 u3 − θ3 u1`` and the point of
+    the line closest to c, ``p0 = −(w1/w2) u3``, moves perpendicular to the line by
+    ``−(w1/w2) θ2 u1 + φ/w2² u3``.
+    """
+    rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
+    centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
+    segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
+    origin = centres.mean(axis=0)
+    moment = np.asarray(m, dtype=float) - np.cross(origin, d)
+    rot_u, w = orthonormal_from_plucker(d, moment, klein_tol=1e-6)
+    _, jac = line_errors_and_jacobian(K, rotations, centres - origin, segments, rot_u, w)
+    jac = jac.reshape(-1, 4)
+    information = jac.T @ jac / pixel_sigma**2
+    try:
+        covariance = np.linalg.inv(information)
+    except np.linalg.LinAlgError:
+        covariance = np.full((4, 4), np.inf)
+    if not np.all(np.isfinite(covariance)) or np.any(np.diag(covariance) < 0):
+        return LineUncertainty(np.full((4, 4), np.inf), math.inf, math.inf, math.nan)
+    w1, w2 = float(w[0]), float(w[1])
+    dir_cov = covariance[np.ix_([0, 2], [0, 2])]
+    pos_jac = np.array([[0.0, -w1 / w2, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0 / w2**2]])
+    pos_cov = pos_jac @ covariance @ pos_jac.T
+    return LineUncertainty(
+        covariance=covariance,
+        direction_sigma_deg=math.degrees(math.sqrt(max(np.linalg.eigvalsh(dir_cov)[-1], 0.0))),
+        position_sigma_m=math.sqrt(max(np.linalg.eigvalsh(pos_cov)[-1], 0.0)),
+        distance_m=abs(w1 / w2),
+    )

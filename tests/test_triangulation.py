@@ -1,11 +1,17 @@
+import gtsam
 import numpy as np
 import pytest
 
 from linebackend.evaluation import line_angle_deg, point_line_distance
+from linebackend.geometry import orthonormal_from_plucker
 from linebackend.triangulation import (
     TriangulationConfig,
     TriangulationStatus,
     backprojection_planes,
+    line_errors_and_jacobian,
+    line_reprojection_errors,
+    line_uncertainty,
+    refine_line,
     reprojection_errors_px,
     triangulate_line,
 )
@@ -39,8 +45,9 @@ def test_noise_free_triangulation_recovers_the_true_line():
     segments = random_segments(rng, 10)
     obs = observe(CAMERA, poses, segments)
     R, t = _arrays(poses)
+    exact = TriangulationConfig(pixel_sigma=0.05)  # data without noise: a small expected σ
     for j, (p, q) in enumerate(segments):
-        res = triangulate_line(CAMERA.K, R, t, obs[:, j])
+        res = triangulate_line(CAMERA.K, R, t, obs[:, j], exact)
         assert res.status is TriangulationStatus.OK
         assert line_angle_deg(res.direction, q - p) < 1e-7
         assert point_line_distance(p, res.direction, res.moment) < 1e-8
@@ -74,7 +81,7 @@ def test_reprojection_errors_match_brute_force_point_to_line_distances():
 
 def test_noisy_triangulation_is_close():
     rng = np.random.default_rng(4)
-    poses = orbit_poses(8)
+    poses = orbit_poses(20, arc=1.2)
     segments = random_segments(rng, 10)
     obs = observe(CAMERA, poses, segments, sigma=1.0, rng=rng)
     R, t = _arrays(poses)
@@ -115,8 +122,8 @@ def test_wrong_association_is_rejected_and_the_rest_triangulated():
     track = obs[:, 0].copy()
     track[3] = obs[3, 1]  # view 3 saw the other line
     R, t = _arrays(poses)
-    res = triangulate_line(CAMERA.K, R, t, track)
-    assert res.ok
+    res = triangulate_line(CAMERA.K, R, t, track, TriangulationConfig(pixel_sigma=0.5))
+    assert res.ok, res.status
     assert not res.inliers[3] and res.inliers.sum() == 7
     p, q = segments[0]
     assert line_angle_deg(res.direction, q - p) < 2.0
@@ -141,6 +148,64 @@ def test_line_behind_the_cameras_fails_the_depth_gate():
     (seg,) = random_segments(rng, 1, size=0.5)
     obs = observe(CAMERA, poses, seg[None])[:, 0]
     R, t = _arrays(poses)
-    res = triangulate_line(CAMERA.K, R, t, obs, TriangulationConfig(min_depth_m=50.0))
+    no_uncertainty_gate = TriangulationConfig(
+        min_depth_m=50.0, max_direction_sigma_deg=np.inf, max_position_sigma_ratio=np.inf
+    )
+    res = triangulate_line(CAMERA.K, R, t, obs, no_uncertainty_gate)
     assert res.status is TriangulationStatus.NEGATIVE_DEPTH
     assert res.ok is False
+
+
+def test_line_jacobian_matches_numerical_derivative():
+    rng = np.random.default_rng(9)
+    poses = orbit_poses(4)
+    (seg,) = random_segments(rng, 1)
+    obs = observe(CAMERA, poses, seg[None], sigma=2.0, rng=rng)[:, 0]  # away from zero residual
+    R, t = _arrays(poses)
+    p, q = seg + rng.normal(scale=0.1, size=(2, 3))
+    d = (q - p) / np.linalg.norm(q - p)
+    rot_u, w = orthonormal_from_plucker(d, np.cross(p, d))
+    e0, jac = line_errors_and_jacobian(CAMERA.K, R, t, obs, rot_u, w)
+    phi = np.arctan2(w[1], w[0])
+    eps = 1e-6
+    for k in range(4):
+        delta = np.zeros(4)
+        delta[k] = eps
+        u_plus = rot_u @ gtsam.Rot3.Expmap(delta[:3]).matrix()
+        phi_plus = phi + delta[3]
+        e1, _ = line_errors_and_jacobian(
+            CAMERA.K, R, t, obs, u_plus, np.array([np.cos(phi_plus), np.sin(phi_plus)])
+        )
+        assert np.allclose((e1 - e0) / eps, jac[:, :, k], rtol=1e-4, atol=1e-3)
+    # the same numbers as the factor's own vectorised evaluation
+    e_factor, _, e_D_U, e_D_W, _ = line_reprojection_errors(
+        R,
+        t,
+        np.broadcast_to(rot_u, (4, 3, 3)),
+        np.broadcast_to(w, (4, 2)),
+        np.broadcast_to([CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy], (4, 4)),
+        obs,
+    )
+    assert np.allclose(np.abs(e_factor), np.abs(e0), rtol=1e-9)
+
+
+def test_uncertainty_matches_monte_carlo():
+    rng = np.random.default_rng(10)
+    poses = orbit_poses(6)
+    (seg,) = random_segments(rng, 1)
+    obs = observe(CAMERA, poses, seg[None])[:, 0]
+    R, t = _arrays(poses)
+    p, q = seg
+    d = (q - p) / np.linalg.norm(q - p)
+    m = np.cross(p, d)
+    sigma = 1.0
+    unc = line_uncertainty(CAMERA.K, R, t, obs, d, m, sigma)
+    angles = []
+    for _ in range(300):
+        noisy = obs + rng.normal(scale=sigma, size=obs.shape)
+        d_hat, _ = refine_line(CAMERA.K, R, t, noisy, d, m, iterations=10)
+        angles.append(np.radians(line_angle_deg(d_hat, d)))
+    # the 2-D direction error: E|δ|² = trace of its covariance, between σ_max² and 2 σ_max²
+    mean_square = np.mean(np.square(angles))
+    sigma_max = np.radians(unc.direction_sigma_deg)
+    assert 0.7 * sigma_max**2 < mean_square < 2.0 * 1.3 * sigma_max**2

@@ -1,0 +1,336 @@
+"""The iSAM2 runner: frame-by-frame ``ISAM2.update`` with an outlier gate and recovery.
+
+Conventions: poses ``gtsam.Pose3`` T_world_camera (right perturbation, ξ = [ω, v]); lines as
+(U: Rot3, W: Rot2), see :mod:`linebackend.graph`.
+
+Per frame (:meth:`IsamRunner.step`): the :class:`~linebackend.graph.GraphBuilder` makes the
+frame's increment (pose, odometry, reprojection factors, landmarks that passed the gates); one
+``ISAM2.update`` adds it together with the factor removals decided at the previous frame; then
+the **outlier gate** tests the frame's new observations — and, every
+:attr:`IsamConfig.full_gate_every` frames and at the end, every observation — by the χ² of the
+whitened residual, ``|e|²/σ² > outlier_chi2`` (default 13.82, the 99.9 % quantile with 2 degrees of
+freedom: about one correct observation in 1000 is removed). Removed factors leave iSAM2 through
+``removeFactorIndices``. **They can come back**: in a full gate pass a removed (or
+triangulation-rejected) observation whose χ² at the current estimate is below
+``readmit_chi2`` (default 9.21, the 99 % quantile: a stricter threshold, so that an observation
+does not oscillate) is added again as a new factor. A landmark left with fewer than the
+triangulation's ``min_views`` active observations is dropped (all its factors removed; iSAM2
+removes the then unused variables).
+
+``IndeterminantLinearSystemException`` (a ``RuntimeError`` "Indeterminate linear system ...
+near variable ... (Symbol: u12)") is prevented by the triangulation gates and, if it still
+happens, caught: the named landmark (or, for a pose, the landmarks new in this update) is
+dropped with a warning, and a fresh ISAM2 is rebuilt from all remaining active factors at the
+last estimate, so nothing else is lost.
+
+At the end (:meth:`IsamRunner.finish`) the removals are applied and the estimate is polished
+by ``final_relinearizations`` full relinearisations (each a fresh ISAM2 built at the current
+estimate, i.e. one Gauss–Newton step on the whole graph), because iSAM2 only relinearises
+variables whose update exceeds ``relinearize_threshold``.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+import warnings
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from linebackend.factors.keys import line_u_key, line_w_key
+from linebackend.graph import CHI2_2DOF, FactorKind, GraphBuilder, ObservationState
+from linebackend.types import Frame
+
+#: Fraction of the variables above which iSAM2 relinearises everything (GTSAM's rule).
+FULL_RELINEARISATION_FRACTION = 0.65
+
+_SYMBOL = re.compile(r"Symbol:\s*([A-Za-z])(\d+)")
+
+
+class BackendWarning(UserWarning):
+    """A recovered problem of the backend (e.g. a landmark dropped after an exception)."""
+
+
+@dataclass(frozen=True)
+class IsamConfig:
+    """Parameters of the iSAM2 runner (values chosen by measurement, see docs/backend.md)."""
+
+    relinearize_threshold: float = 0.01
+    relinearize_skip: int = 1
+    outlier_chi2: float = CHI2_2DOF[0.999]
+    readmit_chi2: float = CHI2_2DOF[0.99]
+    full_gate_every: int = 10
+    final_relinearizations: int = 2
+    outlier_gate: bool = True
+
+
+@dataclass(frozen=True)
+class UpdateStats:
+    """Timing and relinearisation of one frame's update."""
+
+    frame: int
+    update_seconds: float
+    step_seconds: float
+    new_factors: int
+    removed_factors: int
+    variables: int
+    relinearized: int
+    full_relinearisation: bool
+
+
+def isam2_params(config: IsamConfig) -> gtsam.ISAM2Params:
+    """``gtsam.ISAM2Params`` of a config (Gauss–Newton, Cholesky)."""
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(config.relinearize_threshold)
+    params.relinearizeSkip = config.relinearize_skip
+    params.setFactorization("CHOLESKY")
+    params.findUnusedFactorSlots = False
+    return params
+
+
+def _is_indeterminant(exc: BaseException) -> bool:
+    text = str(exc)
+    return "Indeterminate linear system" in text or "Indeterminant" in text
+
+
+class IsamRunner:
+    """Runs iSAM2 frame by frame over the increments of a :class:`GraphBuilder`."""
+
+    def __init__(self, builder: GraphBuilder, config: IsamConfig = IsamConfig()) -> None:  # noqa: B008
+        self.builder = builder
+        self.config = config
+        self.isam = gtsam.ISAM2(isam2_params(config))
+        self.estimate = gtsam.Values()
+        self.updates: list[UpdateStats] = []
+        self.outliers_removed = 0
+        self.readmitted = 0
+        self.landmarks_dropped = 0
+        self.recoveries = 0
+        self.warnings: list[str] = []
+        self._pending_removals: list[int] = []
+        self._frames_done = 0
+
+    # -- the per-frame step ------------------------------------------------------------------------
+
+    def step(self, frame: Frame) -> UpdateStats:
+        """Process one frame; returns its timing."""
+        start = time.perf_counter()
+        increment = self.builder.add_frame(frame, self.estimate)
+        graph = increment.graph(self.builder)
+        removals = self._pending_removals
+        self._pending_removals = []
+        t0 = time.perf_counter()
+        result = self._update(
+            graph, increment.values, increment.records, removals, increment.new_landmarks
+        )
+        update_seconds = time.perf_counter() - t0
+        self.estimate = self.isam.calculateEstimate()
+        self._frames_done += 1
+        if self.config.outlier_gate:
+            full = self._frames_done % self.config.full_gate_every == 0
+            self._gate(None if full else increment.records, readmit=full)
+        variables = self.estimate.size()
+        relinearized = result.getVariablesRelinearized() if result is not None else variables
+        stats = UpdateStats(
+            frame=int(frame.frame),
+            update_seconds=update_seconds,
+            step_seconds=time.perf_counter() - start,
+            new_factors=len(increment.records),
+            removed_factors=len(removals),
+            variables=variables,
+            relinearized=relinearized,
+            full_relinearisation=relinearized >= FULL_RELINEARISATION_FRACTION * variables
+            and variables > 0,
+        )
+        self.updates.append(stats)
+        return stats
+
+    def finish(self) -> None:
+        """Run a final full gate, apply the removals and polish by full relinearisations."""
+        if self.config.outlier_gate:
+            self._gate(None, readmit=True)
+            if self.builder._readmit:  # add the readmitted factors
+                records = []
+                for line_id, obs in self.builder._readmit:
+                    track = self.builder.tracks[line_id]
+                    if track.initialised and not track.dropped:
+                        records.append(self.builder._line_record(track, obs))
+                self.builder._readmit.clear()
+                graph = gtsam.NonlinearFactorGraph()
+                for index in records:
+                    graph.add(self.builder.records[index].factor)
+                self._update(graph, gtsam.Values(), records, self._pending_removals, [])
+                self._pending_removals = []
+        if self._pending_removals:
+            self._update(
+                gtsam.NonlinearFactorGraph(), gtsam.Values(), [], self._pending_removals, []
+            )
+            self._pending_removals = []
+        self.estimate = self.isam.calculateEstimate()
+        for _ in range(self.config.final_relinearizations):
+            self._rebuild(self.estimate)
+            self.estimate = self.isam.calculateEstimate()
+
+    # -- update with recovery ----------------------------------------------------------------------
+
+    def _assign(self, records: list[int], result: gtsam.ISAM2Result) -> None:
+        indices = result.getNewFactorsIndices()
+        for record_index, slot in zip(records, indices, strict=True):
+            self.builder.records[record_index].graph_index = int(slot)
+
+    def _update(self, graph, values, records, removals, new_landmarks):
+        try:
+            result = self.isam.update(graph, values, removals)
+        except RuntimeError as exc:
+            if not _is_indeterminant(exc):
+                raise
+            self._recover(exc, values, new_landmarks)
+            return None
+        self._assign(records, result)
+        return result
+
+    def _rebuild(self, estimate: gtsam.Values) -> None:
+        """Fresh ISAM2 holding every active factor, linearised at ``estimate``."""
+        active = self.builder.active_records()
+        graph = gtsam.NonlinearFactorGraph()
+        for index in active:
+            graph.add(self.builder.records[index].factor)
+        keys = set(graph.keyVector())
+        values = gtsam.Values()
+        for key in keys:
+            values.insert(
+                key,
+                estimate.atPose3(key)
+                if gtsam.Symbol(key).chr() == ord("x")
+                else estimate.atRot3(key)
+                if gtsam.Symbol(key).chr() == ord("u")
+                else estimate.atRot2(key),
+            )
+        self.isam = gtsam.ISAM2(isam2_params(self.config))
+        result = self.isam.update(graph, values)
+        self._assign(active, result)
+
+    def _recover(self, exc: RuntimeError, new_values: gtsam.Values, new_landmarks) -> None:
+        """Drop the landmark the exception names (or the new ones) and rebuild the ISAM2."""
+        estimate = gtsam.Values(self.estimate)
+        for key in new_values.keys():
+            if not estimate.exists(key):
+                estimate.insert(
+                    key,
+                    new_values.atPose3(key)
+                    if gtsam.Symbol(key).chr() == ord("x")
+                    else new_values.atRot3(key)
+                    if gtsam.Symbol(key).chr() == ord("u")
+                    else new_values.atRot2(key),
+                )
+        for _attempt in range(4):
+            match = _SYMBOL.search(str(exc))
+            victims: list[int] = []
+            if match and match.group(1) in ("u", "w"):
+                victims = [int(match.group(2))]
+            elif new_landmarks:
+                victims = list(new_landmarks)
+            else:
+                victims = [
+                    j
+                    for j in self.builder.landmarks()
+                    if self.builder.tracks[j].active_count()
+                    < self.builder.config.triangulation.min_views + 1
+                ]
+            for line_id in victims:
+                if line_id in self.builder.tracks and not self.builder.tracks[line_id].dropped:
+                    self.builder.drop_landmark(line_id)
+                    self.landmarks_dropped += 1
+            message = (
+                f"indeterminant linear system near {match.group(0) if match else '?'}: "
+                f"dropped landmark(s) {victims} and rebuilt iSAM2"
+            )
+            self.warnings.append(message)
+            warnings.warn(message, BackendWarning, stacklevel=3)
+            self.recoveries += 1
+            new_landmarks = []
+            try:
+                self._rebuild(estimate)
+                return
+            except RuntimeError as again:
+                if not _is_indeterminant(again):
+                    raise
+                exc = again
+        raise RuntimeError(f"iSAM2 could not recover from: {exc}")
+
+    # -- outlier gate ---------------------------------------------------------------
+
+    def _gate(self, records: list[int] | None, readmit: bool) -> None:
+        """χ² gate over the line factors in ``records`` (all when ``None``)."""
+        builder = self.builder
+        if records is None:
+            candidates = [
+                (r.line_id, r.observation, i)
+                for i, r in enumerate(builder.records)
+                if r.active and r.kind is FactorKind.LINE
+            ]
+        else:
+            candidates = [
+                (builder.records[i].line_id, builder.records[i].observation, i)
+                for i in records
+                if builder.records[i].kind is FactorKind.LINE and builder.records[i].active
+            ]
+        candidates = [c for c in candidates if self.estimate.exists(line_u_key(c[0]))]
+        if candidates:
+            chi2 = builder.whitened_chi2([(j, o) for j, o, _ in candidates], self.estimate)
+            touched = set()
+            for (line_id, obs, index), value in zip(candidates, chi2, strict=True):
+                if value > self.config.outlier_chi2:
+                    record = builder.records[index]
+                    builder.deactivate(index)
+                    builder.tracks[line_id].states[obs] = ObservationState.REMOVED
+                    if record.graph_index >= 0:
+                        self._pending_removals.append(record.graph_index)
+                    self.outliers_removed += 1
+                    touched.add(line_id)
+            need = builder.config.triangulation.min_views
+            for line_id in touched:
+                if builder.tracks[line_id].active_count() < need:
+                    for index in builder.drop_landmark(line_id):
+                        slot = builder.records[index].graph_index
+                        if slot >= 0:
+                            self._pending_removals.append(slot)
+                    self.landmarks_dropped += 1
+        if readmit:
+            pairs = []
+            for line_id in builder.landmarks():
+                if not self.estimate.exists(line_u_key(line_id)):
+                    continue
+                track = builder.tracks[line_id]
+                for obs, state in enumerate(track.states):
+                    if state in (ObservationState.REMOVED, ObservationState.REJECTED):
+                        pairs.append((line_id, obs))
+            if pairs:
+                chi2 = builder.whitened_chi2(pairs, self.estimate)
+                for (line_id, obs), value in zip(pairs, chi2, strict=True):
+                    if value < self.config.readmit_chi2:
+                        builder.queue_readmission(line_id, obs)
+                        self.readmitted += 1
+
+    # -- summaries ------------------------------------------------------------------
+
+    def latency_summary(self) -> dict[str, float]:
+        """Median and 95th percentile of the update and step times (s)."""
+        if not self.updates:
+            return {}
+        update = np.array([u.update_seconds for u in self.updates])
+        step = np.array([u.step_seconds for u in self.updates])
+        return {
+            "update_median_s": float(np.median(update)),
+            "update_p95_s": float(np.percentile(update, 95)),
+            "step_median_s": float(np.median(step)),
+            "step_p95_s": float(np.percentile(step, 95)),
+            "full_relinearisations": int(sum(u.full_relinearisation for u in self.updates)),
+        }
+
+
+def value_keys_of_line(line_id: int) -> tuple[int, int]:
+    """Return the two value keys (U, W) of a line landmark."""
+    return line_u_key(line_id), line_w_key(line_id)
