@@ -1,0 +1,96 @@
+"""``linebackend replay LOG [--gt GT] --rrd OUT.rrd``: watch the map being built in Rerun.
+
+Replays a segment log through iSAM2 frame by frame (or batch Levenberg–Marquardt with
+``--mode batch``, one step per iteration) and records every step with
+:mod:`linebackend.visualization` (what is logged where: ``docs/rerun.md``). Conventions are
+those of the backend: poses T_world_camera, pixels with the origin at the centre of the
+top-left pixel, Plücker lines (d, m = p × d).
+"""
+
+from __future__ import annotations
+
+import argparse
+import enum
+from pathlib import Path
+
+from linebackend.errors import LineBackendError
+
+
+class ReplayMode(enum.Enum):
+    """Which optimiser is replayed."""
+
+    ISAM = "isam"
+    BATCH = "batch"
+
+
+def add_parser(subparsers) -> None:
+    """Register the ``replay`` subcommand."""
+    from linebackend.visualization import add_recording_arguments
+
+    parser = subparsers.add_parser(
+        "replay",
+        help="replay a segment log through the backend into a Rerun recording",
+        description="Replay LOG through iSAM2 (frame timeline) or batch LM (iteration "
+        "timeline) and record the map, the current frame and the plots for Rerun.",
+    )
+    parser.add_argument("log", metavar="LOG", help="segment log (.jsonl or .jsonl.gz)")
+    parser.add_argument("--gt", metavar="GT", default=None, help="ground truth of the log")
+    parser.add_argument(
+        "--mode", choices=[m.value for m in ReplayMode], default=ReplayMode.ISAM.value
+    )
+    parser.add_argument(
+        "--color-by",
+        choices=["uncertainty", "error"],
+        default=None,
+        help="colour of the estimated lines (default: error with --gt, else uncertainty)",
+    )
+    parser.add_argument("--max-frames", type=int, default=None, help="replay only the first N")
+    parser.add_argument("--iterations", type=int, default=20, help="batch: at most N iterations")
+    add_recording_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Read the log (and truth), replay it, save/stream the recording, print a summary."""
+    from linebackend import visualization as viz
+    from linebackend.segment_log import read_groundtruth, read_segment_log
+
+    if args.rrd is None and not args.spawn:
+        raise LineBackendError("give --rrd OUT.rrd and/or --spawn")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise LineBackendError(f"--max-frames must be at least 1, got {args.max_frames}")
+    header, frames, skipped = read_segment_log(args.log)
+    if args.max_frames is not None:
+        frames = frames[: args.max_frames]
+    groundtruth = read_groundtruth(args.gt) if args.gt else None
+    if args.color_by is None:
+        colouring = (
+            viz.LineColouring.ERROR if groundtruth is not None else viz.LineColouring.UNCERTAINTY
+        )
+    else:
+        colouring = viz.LineColouring(args.color_by)
+    mode = ReplayMode(args.mode)
+    fallback = Path(args.log).name.split(".")[0] + ".rrd"
+    with viz.RerunRecorder(
+        args.rrd,
+        spawn=args.spawn,
+        blueprint=viz.default_blueprint(groundtruth is not None, iterations=mode is ReplayMode.BATCH),
+        fallback_path=fallback,
+    ) as recorder:
+        if mode is ReplayMode.ISAM:
+            result = viz.replay_isam(header, frames, recorder, groundtruth, colouring)
+            steps = f"{len(result.frames_logged)} frame steps"
+        else:
+            result = viz.replay_batch(
+                header, frames, recorder, groundtruth, colouring, max_iterations=args.iterations
+            )
+            steps = f"{len(result.iterations_logged)} iteration steps"
+    snapshot = result.snapshot
+    where = f"saved {recorder.path}" if recorder.path is not None else "streamed to the viewer"
+    print(
+        f"replay ({mode.value}): {len(frames)} frames, {len(snapshot.landmarks.line_ids)} "
+        f"landmarks, reprojection RMSE {snapshot.reprojection_rmse_px:.3f} px, {steps}; {where}"
+    )
+    if skipped.total if hasattr(skipped, "total") else False:
+        print(f"skipped segments: {skipped}")
+    return 0

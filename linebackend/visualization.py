@@ -1,0 +1,960 @@
+"""Rerun recordings of the backend: the map being built (iSAM2), batch iterations, a final map.
+
+This is the only module of ``linebackend`` that imports ``rerun``, and it does so lazily
+(inside :class:`RerunRecorder` and the functions that log), so importing it — e.g. for
+:func:`add_recording_arguments` — and running the backend never load ``rerun``.
+
+Conventions
+-----------
+- Poses are ``gtsam.Pose3`` **T_world_camera** (``world_T_camera``); they are logged as
+  ``rr.Transform3D(translation, quaternion xyzw, relation=ParentFromChild)`` on
+  ``world/camera``: the transform maps camera coordinates into the world (parent) frame.
+- The world frame is logged as ``rr.ViewCoordinates.RIGHT_HAND_Z_UP`` (synthetic logs: z up;
+  pass another :class:`WorldUp` for other data); the camera is x right, y down, z forward,
+  logged as ``Pinhole(camera_xyz=ViewCoordinates.RDF)``.
+- Pixels in the log have their origin at the **centre** of the top-left pixel; Rerun's image
+  space has its origin at the top-left **corner** of that pixel. Everything 2-D (segments,
+  reprojections) and the principal point are therefore shifted by
+  :data:`PIXEL_CENTRE_OFFSET_PX` = +0.5 px, so the 2-D view and the 3-D frustum agree.
+- Lines are Plücker lines, unit direction ``d`` and moment ``m = p × d``. A landmark is drawn
+  as the **segment spanned by its observations**: every active observation's endpoint rays
+  are intersected (closest point) with the line, ``p0 + λ d`` with ``p0 = d × m``, and the
+  strip goes from the smallest to the largest finite λ (as in the pipeline's map).
+
+What is logged where (see ``docs/rerun.md`` for the full table and the colours)
+----------------------------------------------------------------------------------
+Timelines: ``frame`` (replay, one step per iSAM2 update; the state after ``finish()`` at
+``last frame + 1``) and ``iteration`` (batch LM: 0 is the initial guess, k after the k-th
+iteration).
+
+- ``world`` (static): ``ViewCoordinates``; ``world/lines/groundtruth``: true segments.
+- ``world/trajectory/estimate``, ``.../odometry`` (dead reckoning), ``.../groundtruth``:
+  ``LineStrips3D`` of the camera centres up to the current frame.
+- ``world/camera``: ``Transform3D`` of the current pose; ``world/camera/image``: ``Pinhole``
+  (static) and the 2-D content: ``segments/inliers``, ``segments/outliers`` (removed by the χ²
+  gate or rejected by the triangulation), ``segments/unused`` (not (yet) a landmark,
+  unassociated, or dropped), ``reprojections`` (the current estimate of each landmark observed
+  in the frame, drawn between the feet of the observed endpoints on the projected line).
+- ``world/lines/estimate``: ``LineStrips3D`` of the landmarks, ``labels`` = line ids,
+  coloured by :class:`LineColouring`.
+- ``plots/<name>``: ``Scalars`` (styled once with ``SeriesLines``), names in
+  :data:`PLOT_NAMES`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import enum
+import math
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import gtsam
+import numpy as np
+
+from linebackend.errors import LineBackendError
+from linebackend.evaluation import evaluate, point_line_distance, umeyama_alignment
+from linebackend.factors.keys import line_u_key, line_w_key, pose_key
+from linebackend.graph import GraphBuilder, GraphConfig, ObservationState, line_from_orthonormal
+from linebackend.isam import IsamConfig, IsamRunner, UpdateStats
+from linebackend.map_io import LineMap
+from linebackend.triangulation import endpoint_points_on_line, line_uncertainty
+from linebackend.types import UNASSOCIATED_TRACK_ID, Frame, GroundTruth, SegmentLogHeader
+
+if TYPE_CHECKING:  # pragma: no cover
+    import rerun as rr
+
+#: Shift from the log's pixel convention (origin at the centre of the top-left pixel) to
+#: Rerun's (origin at the top-left corner of the image).
+PIXEL_CENTRE_OFFSET_PX = 0.5
+#: Application id of the recordings.
+APPLICATION_ID = "linebackend"
+
+FRAME_TIMELINE = "frame"
+ITERATION_TIMELINE = "iteration"
+
+WORLD = "world"
+TRAJECTORY_ESTIMATE = "world/trajectory/estimate"
+TRAJECTORY_ODOMETRY = "world/trajectory/odometry"
+TRAJECTORY_GROUNDTRUTH = "world/trajectory/groundtruth"
+CAMERA = "world/camera"
+IMAGE = "world/camera/image"
+SEGMENTS_INLIERS = "world/camera/image/segments/inliers"
+SEGMENTS_OUTLIERS = "world/camera/image/segments/outliers"
+SEGMENTS_UNUSED = "world/camera/image/segments/unused"
+REPROJECTIONS = "world/camera/image/reprojections"
+LINES_ESTIMATE = "world/lines/estimate"
+LINES_GROUNDTRUTH = "world/lines/groundtruth"
+PLOTS = "plots"
+
+#: Plot entity (under ``plots/``) -> (legend name, RGB colour).
+PLOT_NAMES: dict[str, tuple[str, tuple[int, int, int]]] = {
+    "reprojection_rmse_px": ("reprojection RMSE [px]", (230, 120, 30)),
+    "landmarks": ("landmarks", (40, 160, 220)),
+    "outliers": ("outliers removed (cumulative)", (220, 50, 50)),
+    "update_ms": ("iSAM2 update [ms]", (150, 90, 200)),
+    "cost": ("graph error (½ Σ whitened²)", (120, 120, 120)),
+    "ate_m": ("ATE RMSE [m]", (40, 180, 90)),
+    "line_angle_deg": ("line angle error, median [deg]", (200, 170, 30)),
+    "line_distance_m": ("line distance error, median [m]", (30, 150, 150)),
+}
+
+COLOUR_ESTIMATE = (255, 140, 0)
+COLOUR_ODOMETRY = (160, 160, 160)
+COLOUR_GROUNDTRUTH = (60, 200, 80)
+COLOUR_TRUE_LINES = (150, 150, 150)
+COLOUR_INLIER = (40, 220, 70)
+COLOUR_OUTLIER = (255, 40, 40)
+COLOUR_UNUSED = (140, 140, 140)
+COLOUR_REPROJECTION = (0, 200, 255)
+COLOUR_UNKNOWN = (200, 200, 200)
+
+#: Colour scale of :attr:`LineColouring.UNCERTAINTY`: perpendicular position σ (m) at full red.
+UNCERTAINTY_FULL_SCALE_M = 0.10
+#: Colour scale of :attr:`LineColouring.ERROR`: distance of the true midpoint to the aligned
+#: estimated line (m) at full red.
+ERROR_FULL_SCALE_M = 0.10
+#: Colour scale of a map line's 4×4 tangent covariance: largest σ (rad) at full red.
+TANGENT_SIGMA_FULL_SCALE = 0.05
+
+
+class LineColouring(enum.Enum):
+    """How estimated lines are coloured (green = good, yellow, red = at/over full scale)."""
+
+    UNCERTAINTY = "uncertainty"
+    ERROR = "error"
+
+
+class WorldUp(enum.Enum):
+    """The world frame's up axis, logged as ``ViewCoordinates``."""
+
+    Z = "z"
+    Y_DOWN = "y_down"
+
+    def view_coordinates(self) -> Any:
+        """The ``rr.ViewCoordinates`` of this convention."""
+        import rerun as rr
+
+        if self is WorldUp.Z:
+            return rr.ViewCoordinates.RIGHT_HAND_Z_UP
+        return rr.ViewCoordinates.RIGHT_HAND_Y_DOWN
+
+
+# --------------------------------------------------------------------------- colours
+
+
+def ramp_colours(values: np.ndarray, full_scale: float) -> np.ndarray:
+    """Green → yellow → red for ``values / full_scale`` in [0, 1] (clipped); NaN → grey.
+
+    Returns an ``(n, 3)`` uint8 array.
+    """
+    values = np.asarray(values, dtype=float).reshape(-1)
+    t = np.clip(values / full_scale, 0.0, 1.0)
+    red = np.where(t < 0.5, 2.0 * t, 1.0)
+    green = np.where(t < 0.5, 1.0, 2.0 * (1.0 - t))
+    colours = np.column_stack([red * 255, green * 220, np.full_like(t, 40.0)])
+    colours[~np.isfinite(values)] = COLOUR_UNKNOWN
+    return np.round(colours).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------- snapshots
+
+
+@dataclass(frozen=True, eq=False)
+class LandmarkSnapshot:
+    """Estimated lines at one instant.
+
+    ``directions`` / ``moments`` are ``(n, 3)`` (unit d, m = p × d), ``endpoints_world`` is
+    ``(n, 2, 3)`` (the extent spanned by the observations), ``position_sigma_m`` ``(n,)``
+    the perpendicular position σ (poses held fixed; NaN if unknown), ``tangent_sigma`` the
+    largest σ of a map's 4×4 covariance (NaN if none).
+    """
+
+    line_ids: np.ndarray
+    directions: np.ndarray
+    moments: np.ndarray
+    endpoints_world: np.ndarray
+    position_sigma_m: np.ndarray
+    tangent_sigma: np.ndarray
+
+    @staticmethod
+    def empty() -> LandmarkSnapshot:
+        """A snapshot without lines."""
+        return LandmarkSnapshot(
+            np.zeros(0, dtype=np.int64),
+            np.zeros((0, 3)),
+            np.zeros((0, 3)),
+            np.zeros((0, 2, 3)),
+            np.zeros(0),
+            np.zeros(0),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class MapSnapshot:
+    """Poses and lines at one instant (a frame of the replay or an iteration of LM)."""
+
+    frames: np.ndarray
+    world_T_camera: tuple[gtsam.Pose3, ...]
+    landmarks: LandmarkSnapshot
+    reprojection_rmse_px: float = math.nan
+    active_observations: int = 0
+    lines_without_extent: int = 0
+
+    @property
+    def positions_world(self) -> np.ndarray:
+        """``(k, 3)`` camera centres."""
+        if not self.world_T_camera:
+            return np.zeros((0, 3))
+        return np.array([np.asarray(p.translation(), dtype=float) for p in self.world_T_camera])
+
+
+def observation_extent(
+    K: np.ndarray,  # noqa: N803
+    world_T_cameras: Sequence[gtsam.Pose3],
+    segments_px: np.ndarray,
+    d: np.ndarray,
+    m: np.ndarray,
+) -> np.ndarray | None:
+    """``(2, 3)`` extent of the line (d, m) spanned by the observed segments, or ``None``.
+
+    Each endpoint ray's closest point on the line is ``p0 + λ d`` (``p0 = d × m``); endpoints
+    with a non-finite λ (ray parallel to the line) are ignored — the same rule as the map
+    written by :mod:`linebackend.pipeline`.
+    """
+    if len(world_T_cameras) == 0:
+        return None
+    matrices = np.array([p.matrix() for p in world_T_cameras])
+    lambdas, _depths = endpoint_points_on_line(
+        K, matrices[:, :3, :3], matrices[:, :3, 3], segments_px, d, m
+    )
+    values = lambdas[np.isfinite(lambdas)]
+    if len(values) == 0:
+        return None
+    p0 = np.cross(d, m)
+    return np.array([p0 + values.min() * d, p0 + values.max() * d])
+
+
+def snapshot_from_values(builder: GraphBuilder, values: gtsam.Values) -> MapSnapshot:
+    """Poses and landmarks of ``builder``'s graph at ``values`` (an iSAM2 or LM estimate)."""
+    frames = [f for f in builder.frames if values.exists(pose_key(f))]
+    poses = {f: values.atPose3(pose_key(f)) for f in frames}
+    ids, dirs, moms, extents, sigmas = [], [], [], [], []
+    pairs: list[tuple[int, int]] = []
+    no_extent = 0
+    for line_id in builder.landmarks():
+        if not values.exists(line_u_key(line_id)) or not values.exists(line_w_key(line_id)):
+            continue
+        d, m = line_from_orthonormal(
+            values.atRot3(line_u_key(line_id)), values.atRot2(line_w_key(line_id))
+        )
+        track = builder.tracks[line_id]
+        active = [
+            obs
+            for obs, state in enumerate(track.states)
+            if state is ObservationState.ACTIVE and track.frames[obs] in poses
+        ]
+        pairs.extend((line_id, obs) for obs in active)
+        cams = [poses[track.frames[obs]] for obs in active]
+        segments = np.array([track.segments_px[obs] for obs in active]).reshape(-1, 4)
+        extent = observation_extent(builder.K, cams, segments, d, m)
+        if extent is None:
+            no_extent += 1
+            continue
+        matrices = np.array([p.matrix() for p in cams])
+        sigma = line_uncertainty(
+            builder.K, matrices[:, :3, :3], matrices[:, :3, 3], segments, d, m, builder.pixel_sigma
+        ).position_sigma_m
+        ids.append(line_id)
+        dirs.append(d)
+        moms.append(m)
+        extents.append(extent)
+        sigmas.append(sigma if math.isfinite(sigma) else math.nan)
+    rmse = math.nan
+    if pairs:
+        squared = builder.whitened_chi2(pairs, values) * builder.pixel_sigma**2
+        rmse = float(np.sqrt(np.sum(squared) / (2 * len(pairs))))
+    landmarks = (
+        LandmarkSnapshot(
+            np.array(ids, dtype=np.int64),
+            np.array(dirs),
+            np.array(moms),
+            np.array(extents),
+            np.array(sigmas, dtype=float),
+            np.full(len(ids), math.nan),
+        )
+        if ids
+        else LandmarkSnapshot.empty()
+    )
+    return MapSnapshot(
+        frames=np.array(frames, dtype=np.int64),
+        world_T_camera=tuple(poses[f] for f in frames),
+        landmarks=landmarks,
+        reprojection_rmse_px=rmse,
+        active_observations=len(pairs),
+        lines_without_extent=no_extent,
+    )
+
+
+def snapshot_from_map(line_map: LineMap) -> MapSnapshot:
+    """Poses and lines of a :class:`LineMap` (lines without a finite extent are left out)."""
+    poses = sorted(line_map.poses, key=lambda p: p.frame)
+    lines = [ln for ln in line_map.lines if np.all(np.isfinite(ln.endpoints_world))]
+    if lines:
+        tangent = np.array(
+            [
+                math.sqrt(max(float(np.linalg.eigvalsh(ln.covariance)[-1]), 0.0))
+                if ln.covariance is not None and np.all(np.isfinite(ln.covariance))
+                else math.nan
+                for ln in lines
+            ]
+        )
+        landmarks = LandmarkSnapshot(
+            np.array([ln.id for ln in lines], dtype=np.int64),
+            np.array([ln.direction for ln in lines], dtype=float),
+            np.array([ln.moment for ln in lines], dtype=float),
+            np.array([ln.endpoints_world for ln in lines], dtype=float),
+            np.full(len(lines), math.nan),
+            tangent,
+        )
+    else:
+        landmarks = LandmarkSnapshot.empty()
+    rmse = line_map.stats.get("reprojection_rmse_px") if isinstance(line_map.stats, dict) else None
+    return MapSnapshot(
+        frames=np.array([p.frame for p in poses], dtype=np.int64),
+        world_T_camera=tuple(p.world_T_camera for p in poses),
+        landmarks=landmarks,
+        reprojection_rmse_px=math.nan if rmse is None else float(rmse),
+        lines_without_extent=len(line_map.lines) - len(lines),
+    )
+
+
+def line_errors_m(snapshot: MapSnapshot, groundtruth: GroundTruth) -> np.ndarray:
+    """Per landmark of ``snapshot``: distance (m) of the true segment's midpoint to the line.
+
+    The estimate is first aligned onto the truth (Umeyama, SE(3), on the matched camera
+    centres), as in :mod:`linebackend.evaluation`; lines without a true counterpart get NaN.
+    """
+    lm = snapshot.landmarks
+    out = np.full(len(lm.line_ids), math.nan)
+    matched = [i for i, f in enumerate(snapshot.frames) if int(f) in groundtruth.poses]
+    if not matched or len(lm.line_ids) == 0:
+        return out
+    est = snapshot.positions_world[matched]
+    gt = np.array(
+        [np.asarray(groundtruth.poses[int(snapshot.frames[i])].translation()) for i in matched]
+    )
+    alignment = umeyama_alignment(est, gt)
+    for k, line_id in enumerate(lm.line_ids.tolist()):
+        segment = groundtruth.lines.get(int(line_id))
+        if segment is None:
+            continue
+        d, m = alignment.apply_line(lm.directions[k], lm.moments[k])
+        out[k] = point_line_distance(0.5 * (segment[0] + segment[1]), d, m)
+    return out
+
+
+def line_colours(
+    snapshot: MapSnapshot, colouring: LineColouring, groundtruth: GroundTruth | None
+) -> np.ndarray:
+    """``(n, 3)`` uint8 colours of the landmarks of ``snapshot``."""
+    lm = snapshot.landmarks
+    if colouring is LineColouring.ERROR and groundtruth is not None:
+        return ramp_colours(line_errors_m(snapshot, groundtruth), ERROR_FULL_SCALE_M)
+    if np.any(np.isfinite(lm.position_sigma_m)):
+        return ramp_colours(lm.position_sigma_m, UNCERTAINTY_FULL_SCALE_M)
+    return ramp_colours(lm.tangent_sigma, TANGENT_SIGMA_FULL_SCALE)
+
+
+# --------------------------------------------------------------------------- image content
+
+
+@dataclass(frozen=True, eq=False)
+class FrameImage:
+    """2-D content of one frame (pixels in the log's convention, before the +0.5 shift).
+
+    Each array is ``(n, 4)`` ``[x1, y1, x2, y2]``; ``reprojection_ids`` are the line ids of
+    the rows of ``reprojections_px``.
+    """
+
+    inliers_px: np.ndarray
+    outliers_px: np.ndarray
+    unused_px: np.ndarray
+    reprojections_px: np.ndarray
+    reprojection_ids: np.ndarray
+
+
+def image_line(
+    K: np.ndarray, world_T_camera: gtsam.Pose3, d: np.ndarray, m: np.ndarray  # noqa: N803
+) -> np.ndarray:
+    """Homogeneous image line ``l ∝ K⁻ᵀ m_c`` (pixels, log convention), ``m_c = Rᵀ(m − t × d)``."""
+    matrix = world_T_camera.matrix()
+    rotation, t = matrix[:3, :3], matrix[:3, 3]
+    m_camera = rotation.T @ (np.asarray(m, float) - np.cross(t, np.asarray(d, float)))
+    return np.linalg.solve(K.T, m_camera)
+
+
+def foot_points(line: np.ndarray, segment_px: np.ndarray) -> np.ndarray | None:
+    """Feet ``[x1, y1, x2, y2]`` of a segment's endpoints on the image line, or ``None``."""
+    norm2 = float(line[0] ** 2 + line[1] ** 2)
+    if not math.isfinite(norm2) or norm2 < 1e-300:
+        return None
+    out = []
+    for x, y in (segment_px[:2], segment_px[2:]):
+        s = (line[0] * x + line[1] * y + line[2]) / norm2
+        out.extend([x - s * line[0], y - s * line[1]])
+    result = np.array(out)
+    return result if np.all(np.isfinite(result)) else None
+
+
+def frame_image(builder: GraphBuilder, frame: Frame, values: gtsam.Values) -> FrameImage:
+    """Classify the segments of ``frame`` by the state of their observation, reproject lines."""
+    f = int(frame.frame)
+    inliers, outliers, unused, reprojections, reprojection_ids = [], [], [], [], []
+    pose = values.atPose3(pose_key(f)) if values.exists(pose_key(f)) else None
+    seen: set[int] = set()
+    for track_id, segment in zip(frame.track_ids.tolist(), frame.segments_px, strict=True):
+        track = builder.tracks.get(int(track_id))
+        if track_id == UNASSOCIATED_TRACK_ID or track is None or track_id in seen:
+            unused.append(segment)
+            continue
+        seen.add(track_id)
+        obs = max((i for i, g in enumerate(track.frames) if g == f), default=-1)
+        state = track.states[obs] if obs >= 0 else ObservationState.PENDING
+        if state is ObservationState.ACTIVE:
+            inliers.append(segment)
+        elif state in (ObservationState.REMOVED, ObservationState.REJECTED):
+            outliers.append(segment)
+        else:
+            unused.append(segment)
+        if (
+            pose is not None
+            and state in (ObservationState.ACTIVE, ObservationState.REMOVED, ObservationState.REJECTED)
+            and values.exists(line_u_key(track_id))
+        ):
+            d, m = line_from_orthonormal(
+                values.atRot3(line_u_key(track_id)), values.atRot2(line_w_key(track_id))
+            )
+            feet = foot_points(image_line(builder.K, pose, d, m), np.asarray(segment, float))
+            if feet is not None:
+                reprojections.append(feet)
+                reprojection_ids.append(track_id)
+
+    def rows(items: list) -> np.ndarray:
+        return np.array(items, dtype=float).reshape(-1, 4)
+
+    return FrameImage(
+        rows(inliers),
+        rows(outliers),
+        rows(unused),
+        rows(reprojections),
+        np.array(reprojection_ids, dtype=np.int64),
+    )
+
+
+# --------------------------------------------------------------------------- the recorder
+
+
+def viewer_available() -> bool:
+    """Whether a native viewer could start here: a ``rerun`` executable and a display."""
+    if shutil.which("rerun") is None:
+        return False
+    if sys.platform.startswith("linux"):
+        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    return True
+
+
+def default_blueprint(with_groundtruth: bool, iterations: bool = False) -> Any:
+    """3-D view, image view and plots (one time-series view per quantity)."""
+    import rerun.blueprint as rrb
+
+    names = ["reprojection_rmse_px", "landmarks"]
+    names += ["cost"] if iterations else ["outliers", "update_ms"]
+    if with_groundtruth:
+        names += ["ate_m", "line_angle_deg", "line_distance_m"]
+    plots = [rrb.TimeSeriesView(origin=f"{PLOTS}/{n}", name=PLOT_NAMES[n][0]) for n in names]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(origin=WORLD, name="3D map"),
+                rrb.Spatial2DView(origin=IMAGE, name="current frame"),
+                row_shares=[3, 2],
+            ),
+            rrb.Grid(*plots, name="plots"),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=False,
+    )
+
+
+class RerunRecorder:
+    """A Rerun recording saved atomically (and optionally streamed to a spawned viewer).
+
+    Data goes to a temporary ``.rrd`` in the target's directory, which replaces the target
+    (:func:`os.replace`) on :meth:`close`; on an error the temporary file is removed and an
+    existing target is left untouched. Use as a context manager.
+
+    Parameters
+    ----------
+    rrd_path
+        Where the recording is saved; ``None`` only with a spawned viewer.
+    spawn
+        Try to open a viewer (``rr.spawn``); when none can start, only save and say so in
+        :attr:`messages` (and on stderr).
+    blueprint
+        The default blueprint.
+    fallback_path
+        Where to save when ``spawn`` fails and ``rrd_path`` is ``None``.
+    """
+
+    def __init__(
+        self,
+        rrd_path: str | os.PathLike | None,
+        spawn: bool = False,
+        blueprint: Any = None,
+        fallback_path: str | os.PathLike = "linebackend.rrd",
+        recording_id: str | None = None,
+    ) -> None:
+        import rerun as rr
+
+        self._rr = rr
+        self.messages: list[str] = []
+        self.spawned = False
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+        sinks = []
+        if spawn:
+            if viewer_available():
+                try:
+                    self.rec.spawn(connect=False, default_blueprint=blueprint)
+                    sinks.append(rr.GrpcSink())
+                    self.spawned = True
+                except Exception as exc:  # noqa: BLE001 - any failure means: no viewer
+                    self._say(f"could not start a Rerun viewer ({exc})")
+            else:
+                self._say("no display or no 'rerun' executable: cannot start a viewer")
+            if not self.spawned and rrd_path is None:
+                rrd_path = fallback_path
+        if rrd_path is None and not self.spawned:
+            raise LineBackendError("a recording needs an .rrd path or a viewer (--rrd/--spawn)")
+        self.path = None if rrd_path is None else Path(rrd_path)
+        self._tmp: Path | None = None
+        if self.path is not None:
+            directory = self.path.parent if str(self.path.parent) else Path(".")
+            if not directory.is_dir():
+                raise LineBackendError(f"{self.path}: directory {directory} does not exist")
+            self._tmp = directory / f".{self.path.name}.{os.getpid()}.{time.time_ns()}.tmp"
+            sinks.append(rr.FileSink(str(self._tmp)))
+        self.rec.set_sinks(*sinks, default_blueprint=blueprint)
+        if self.path is not None and not self.spawned and spawn:
+            self._say(f"saving the recording to {self.path} instead")
+
+    def _say(self, text: str) -> None:
+        self.messages.append(text)
+        print(f"linebackend: {text}", file=sys.stderr)
+
+    # -- context ---------------------------------------------------------------------------------
+
+    def __enter__(self) -> RerunRecorder:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+    def close(self) -> Path | None:
+        """Flush, close the sinks and move the recording into place; returns its path."""
+        self.rec.flush()
+        self.rec.disconnect()
+        if self._tmp is not None and self.path is not None:
+            os.replace(self._tmp, self.path)
+            self._tmp = None
+        return self.path
+
+    def abort(self) -> None:
+        """Close without writing the target; the temporary file is removed."""
+        try:
+            self.rec.disconnect()
+        finally:
+            if self._tmp is not None:
+                self._tmp.unlink(missing_ok=True)
+                self._tmp = None
+
+    # -- time ------------------------------------------------------------------------------------
+
+    def set_frame(self, frame: int, stamp: float | None = None) -> None:
+        """Set the ``frame`` timeline (and ``stamp``, seconds, when given)."""
+        self.rec.set_time(FRAME_TIMELINE, sequence=int(frame))
+        if stamp is not None and math.isfinite(stamp):
+            self.rec.set_time("stamp", duration=float(stamp))
+
+    def set_iteration(self, iteration: int) -> None:
+        """Set the ``iteration`` timeline."""
+        self.rec.set_time(ITERATION_TIMELINE, sequence=int(iteration))
+
+    # -- static content --------------------------------------------------------------------------
+
+    def log_setup(
+        self,
+        header: SegmentLogHeader | None,
+        groundtruth: GroundTruth | None = None,
+        world_up: WorldUp = WorldUp.Z,
+    ) -> None:
+        """Static content: conventions, the pinhole, true lines, plot styles."""
+        rr = self._rr
+        self.rec.log(WORLD, world_up.view_coordinates(), static=True)
+        if header is not None:
+            cam = header.camera
+            self.rec.log(
+                IMAGE,
+                rr.Pinhole(
+                    focal_length=[cam.fx, cam.fy],
+                    principal_point=[
+                        cam.cx + PIXEL_CENTRE_OFFSET_PX,
+                        cam.cy + PIXEL_CENTRE_OFFSET_PX,
+                    ],
+                    width=cam.width,
+                    height=cam.height,
+                    camera_xyz=rr.ViewCoordinates.RDF,
+                    image_plane_distance=0.3,
+                ),
+                static=True,
+            )
+        if groundtruth is not None and groundtruth.lines:
+            ids = sorted(groundtruth.lines)
+            self.rec.log(
+                LINES_GROUNDTRUTH,
+                rr.LineStrips3D(
+                    [np.asarray(groundtruth.lines[j], dtype=float) for j in ids],
+                    colors=[COLOUR_TRUE_LINES] * len(ids),
+                    labels=[str(j) for j in ids],
+                    show_labels=False,
+                    radii=rr.Radius.ui_points(1.0),
+                ),
+                static=True,
+            )
+        for name, (label, colour) in PLOT_NAMES.items():
+            self.rec.log(
+                f"{PLOTS}/{name}", rr.SeriesLines(colors=[colour], names=[label]), static=True
+            )
+
+    # -- dynamic content -------------------------------------------------------------------------
+
+    def _strip(self, entity: str, positions: np.ndarray, colour: tuple[int, int, int]) -> None:
+        rr = self._rr
+        if len(positions) >= 2:
+            self.rec.log(entity, rr.LineStrips3D([positions], colors=[colour]))
+        elif len(positions) == 1:
+            self.rec.log(entity, rr.LineStrips3D([np.vstack([positions, positions])], colors=[colour]))
+
+    def log_map(
+        self,
+        snapshot: MapSnapshot,
+        colouring: LineColouring = LineColouring.UNCERTAINTY,
+        groundtruth: GroundTruth | None = None,
+    ) -> None:
+        """Estimated trajectory and lines at the current time."""
+        rr = self._rr
+        self._strip(TRAJECTORY_ESTIMATE, snapshot.positions_world, COLOUR_ESTIMATE)
+        lm = snapshot.landmarks
+        if len(lm.line_ids):
+            self.rec.log(
+                LINES_ESTIMATE,
+                rr.LineStrips3D(
+                    list(lm.endpoints_world),
+                    colors=line_colours(snapshot, colouring, groundtruth),
+                    labels=[str(j) for j in lm.line_ids.tolist()],
+                    show_labels=False,
+                    radii=rr.Radius.ui_points(2.0),
+                ),
+            )
+        else:
+            self.rec.log(LINES_ESTIMATE, rr.Clear(recursive=False))
+        if groundtruth is not None:
+            frames = [int(f) for f in snapshot.frames if int(f) in groundtruth.poses]
+            self._strip(
+                TRAJECTORY_GROUNDTRUTH,
+                np.array([np.asarray(groundtruth.poses[f].translation()) for f in frames]).reshape(
+                    -1, 3
+                ),
+                COLOUR_GROUNDTRUTH,
+            )
+
+    def log_odometry(self, positions_world: np.ndarray) -> None:
+        """The dead-reckoned trajectory (odometry alone)."""
+        self._strip(TRAJECTORY_ODOMETRY, np.asarray(positions_world).reshape(-1, 3), COLOUR_ODOMETRY)
+
+    def log_camera(self, world_T_camera: gtsam.Pose3) -> None:
+        """The current camera: ``Transform3D`` (parent from child: camera → world)."""
+        rr = self._rr
+        q = world_T_camera.rotation().toQuaternion()
+        self.rec.log(
+            CAMERA,
+            rr.Transform3D(
+                translation=np.asarray(world_T_camera.translation(), dtype=float),
+                quaternion=rr.Quaternion(xyzw=[q.x(), q.y(), q.z(), q.w()]),
+                relation=rr.TransformRelation.ParentFromChild,
+            ),
+        )
+
+    def log_image(self, image: FrameImage) -> None:
+        """Segments of the current frame and the reprojections (shifted to Rerun's pixels)."""
+        rr = self._rr
+        for entity, rows, colour in (
+            (SEGMENTS_INLIERS, image.inliers_px, COLOUR_INLIER),
+            (SEGMENTS_OUTLIERS, image.outliers_px, COLOUR_OUTLIER),
+            (SEGMENTS_UNUSED, image.unused_px, COLOUR_UNUSED),
+            (REPROJECTIONS, image.reprojections_px, COLOUR_REPROJECTION),
+        ):
+            if len(rows):
+                strips = (rows.reshape(-1, 2, 2) + PIXEL_CENTRE_OFFSET_PX).astype(np.float32)
+                labels = (
+                    [str(j) for j in image.reprojection_ids.tolist()]
+                    if entity == REPROJECTIONS
+                    else None
+                )
+                self.rec.log(
+                    entity,
+                    rr.LineStrips2D(
+                        list(strips),
+                        colors=[colour] * len(rows),
+                        labels=labels,
+                        show_labels=False,
+                        radii=rr.Radius.ui_points(1.5),
+                    ),
+                )
+            else:
+                self.rec.log(entity, rr.Clear(recursive=False))
+
+    def log_scalar(self, name: str, value: float) -> None:
+        """One point of plot ``plots/<name>`` (skipped when not finite)."""
+        if name not in PLOT_NAMES:
+            raise ValueError(f"unknown plot {name!r}")
+        if value is not None and math.isfinite(float(value)):
+            self.rec.log(f"{PLOTS}/{name}", self._rr.Scalars(float(value)))
+
+    def log_accuracy(self, snapshot: MapSnapshot, groundtruth: GroundTruth) -> None:
+        """ATE and line errors of ``snapshot`` against the truth (see :mod:`evaluation`)."""
+        report = evaluate(
+            {int(f): p for f, p in zip(snapshot.frames, snapshot.world_T_camera, strict=True)},
+            {
+                int(j): (snapshot.landmarks.directions[k], snapshot.landmarks.moments[k])
+                for k, j in enumerate(snapshot.landmarks.line_ids.tolist())
+            },
+            groundtruth,
+        )
+        self.log_scalar("ate_m", report.ate_rmse_m)
+        self.log_scalar("line_angle_deg", report.line_angle_deg_median)
+        self.log_scalar("line_distance_m", report.line_dist_m_median)
+
+
+# --------------------------------------------------------------------------- replay
+
+
+@dataclass(eq=False)
+class ReplayResult:
+    """What a replay did: the runner (iSAM2) or final values (batch), and the last snapshot."""
+
+    builder: GraphBuilder
+    snapshot: MapSnapshot
+    runner: IsamRunner | None = None
+    values: gtsam.Values | None = None
+    frames_logged: list[int] = field(default_factory=list)
+    iterations_logged: list[int] = field(default_factory=list)
+    rrd_path: Path | None = None
+    messages: list[str] = field(default_factory=list)
+
+
+def _odometry_positions(builder: GraphBuilder) -> np.ndarray:
+    return np.array(
+        [np.asarray(builder.initial_poses[f].translation(), dtype=float) for f in builder.frames]
+    ).reshape(-1, 3)
+
+
+def replay_isam(
+    header: SegmentLogHeader,
+    frames: Sequence[Frame],
+    recorder: RerunRecorder,
+    groundtruth: GroundTruth | None = None,
+    colouring: LineColouring = LineColouring.UNCERTAINTY,
+    graph_config: GraphConfig = GraphConfig(),  # noqa: B008 - frozen dataclass
+    isam_config: IsamConfig = IsamConfig(),  # noqa: B008 - frozen dataclass
+    on_step: Callable[[int, IsamRunner], None] | None = None,
+) -> ReplayResult:
+    """Run iSAM2 frame by frame and log the state after every update on the ``frame`` timeline.
+
+    After the last frame, :meth:`IsamRunner.finish` (final gate and relinearisations) is
+    logged at ``frame = last + 1``.
+    """
+    if not frames:
+        raise LineBackendError("the log holds no frames")
+    builder = GraphBuilder(header, graph_config)
+    runner = IsamRunner(builder, isam_config)
+    recorder.log_setup(header, groundtruth)
+    logged = []
+    snapshot = MapSnapshot(np.zeros(0, np.int64), (), LandmarkSnapshot.empty())
+    for frame in frames:
+        stats: UpdateStats = runner.step(frame)
+        recorder.set_frame(frame.frame, frame.stamp)
+        snapshot = snapshot_from_values(builder, runner.estimate)
+        _log_state(recorder, builder, snapshot, colouring, groundtruth)
+        recorder.log_scalar("outliers", runner.outliers_removed)
+        recorder.log_scalar("update_ms", 1e3 * stats.update_seconds)
+        if runner.estimate.exists(pose_key(frame.frame)):
+            recorder.log_camera(runner.estimate.atPose3(pose_key(frame.frame)))
+        recorder.log_image(frame_image(builder, frame, runner.estimate))
+        logged.append(int(frame.frame))
+        if on_step is not None:
+            on_step(int(frame.frame), runner)
+    runner.finish()
+    final_frame = int(frames[-1].frame) + 1
+    recorder.set_frame(final_frame)
+    snapshot = snapshot_from_values(builder, runner.estimate)
+    _log_state(recorder, builder, snapshot, colouring, groundtruth)
+    recorder.log_scalar("outliers", runner.outliers_removed)
+    recorder.log_image(frame_image(builder, frames[-1], runner.estimate))
+    logged.append(final_frame)
+    return ReplayResult(builder, snapshot, runner=runner, values=runner.estimate, frames_logged=logged)
+
+
+def _log_state(recorder, builder, snapshot, colouring, groundtruth) -> None:
+    recorder.log_map(snapshot, colouring, groundtruth)
+    recorder.log_odometry(_odometry_positions(builder))
+    recorder.log_scalar("reprojection_rmse_px", snapshot.reprojection_rmse_px)
+    recorder.log_scalar("landmarks", len(snapshot.landmarks.line_ids))
+    if groundtruth is not None:
+        recorder.log_accuracy(snapshot, groundtruth)
+
+
+def build_batch_graph(
+    header: SegmentLogHeader,
+    frames: Sequence[Frame],
+    graph_config: GraphConfig = GraphConfig(),  # noqa: B008 - frozen dataclass
+) -> tuple[GraphBuilder, gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """All increments of the log in one graph, at the builder's initial guesses."""
+    builder = GraphBuilder(header, graph_config)
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for frame in frames:
+        increment = builder.add_frame(frame)
+        graph.push_back(increment.graph(builder))
+        values.insert(increment.values)
+    return builder, graph, values
+
+
+def replay_batch(
+    header: SegmentLogHeader,
+    frames: Sequence[Frame],
+    recorder: RerunRecorder,
+    groundtruth: GroundTruth | None = None,
+    colouring: LineColouring = LineColouring.UNCERTAINTY,
+    graph_config: GraphConfig = GraphConfig(),  # noqa: B008 - frozen dataclass
+    max_iterations: int = 20,
+    relative_tolerance: float = 1e-5,
+) -> ReplayResult:
+    """Batch Levenberg–Marquardt, logging the map after each iteration (``iteration`` timeline).
+
+    Iteration 0 is the initial guess (dead reckoning and the triangulated lines). Stops after
+    ``max_iterations`` or when the error decreases by less than ``relative_tolerance``.
+    """
+    if not frames:
+        raise LineBackendError("the log holds no frames")
+    builder, graph, values = build_batch_graph(header, frames, graph_config)
+    recorder.log_setup(header, groundtruth)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams())
+    logged = []
+
+    def log(iteration: int, current: gtsam.Values) -> MapSnapshot:
+        recorder.set_iteration(iteration)
+        snapshot = snapshot_from_values(builder, current)
+        _log_state(recorder, builder, snapshot, colouring, groundtruth)
+        recorder.log_scalar("cost", graph.error(current))
+        if snapshot.world_T_camera:
+            recorder.log_camera(snapshot.world_T_camera[-1])
+        logged.append(iteration)
+        return snapshot
+
+    snapshot = log(0, values)
+    previous = graph.error(values)
+    for iteration in range(1, max_iterations + 1):
+        optimizer.iterate()
+        current = optimizer.values()
+        snapshot = log(iteration, current)
+        error = graph.error(current)
+        if previous - error <= relative_tolerance * max(previous, 1e-300):
+            break
+        previous = error
+    return ReplayResult(
+        builder, snapshot, values=optimizer.values(), iterations_logged=logged
+    )
+
+
+# --------------------------------------------------------------------------- refine hook
+
+
+def add_recording_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--rrd PATH`` and ``--spawn`` to a subcommand's parser (imports no ``rerun``)."""
+    group = parser.add_argument_group("Rerun recording")
+    group.add_argument(
+        "--rrd", metavar="PATH", default=None, help="save a Rerun recording (.rrd) to PATH"
+    )
+    group.add_argument(
+        "--spawn",
+        action="store_true",
+        help="open a Rerun viewer; when none can start, save the recording instead and say so",
+    )
+
+
+def record_refinement(
+    result: Any,
+    rrd_path: str | os.PathLike | None,
+    spawn: bool = False,
+    groundtruth: GroundTruth | None = None,
+    header: SegmentLogHeader | None = None,
+    colouring: LineColouring | None = None,
+    iterations: Sequence[LineMap] | None = None,
+) -> Path | None:
+    """Record a refinement result (its final map) to ``rrd_path`` and/or a spawned viewer.
+
+    ``result`` is a :class:`LineMap` or an object with a ``line_map`` (or ``map``) attribute
+    holding one (and optionally ``header``). The map is logged at ``iteration`` = the number of
+    ``iterations`` (default 0); when ``iterations`` (maps after each LM iteration) are given,
+    each is logged at its own ``iteration`` first. Returns the saved path (``None`` when only
+    streamed). With ``rrd_path=None`` and ``spawn=False`` nothing happens.
+    """
+    if rrd_path is None and not spawn:
+        return None
+    line_map = result if isinstance(result, LineMap) else getattr(result, "line_map", None)
+    if line_map is None:
+        line_map = getattr(result, "map", None)
+    if not isinstance(line_map, LineMap):
+        raise LineBackendError("record_refinement needs a LineMap (or a result holding one)")
+    header = header if header is not None else getattr(result, "header", None)
+    if colouring is None:
+        colouring = LineColouring.ERROR if groundtruth is not None else LineColouring.UNCERTAINTY
+    maps = list(iterations or []) + [line_map]
+    with RerunRecorder(
+        rrd_path,
+        spawn=spawn,
+        blueprint=default_blueprint(groundtruth is not None, iterations=True),
+        fallback_path="refine.rrd",
+    ) as recorder:
+        recorder.log_setup(header, groundtruth)
+        for iteration, current in enumerate(maps):
+            recorder.set_iteration(iteration)
+            snapshot = snapshot_from_map(current)
+            recorder.log_map(snapshot, colouring, groundtruth)
+            recorder.log_scalar("reprojection_rmse_px", snapshot.reprojection_rmse_px)
+            recorder.log_scalar("landmarks", len(snapshot.landmarks.line_ids))
+            if groundtruth is not None:
+                recorder.log_accuracy(snapshot, groundtruth)
+            if snapshot.world_T_camera:
+                recorder.log_camera(snapshot.world_T_camera[-1])
+        return recorder.path
