@@ -126,16 +126,39 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[0] * b[1] - a[1] * b[0]))
 
 
-#: Packed row layouts of :func:`line_reprojection_errors` (one row per factor).
-POSE_ROW = 12  # world_R_camera row-major (9), world_t_camera (3)
-LINE_ROW = 11  # U row-major (9), cos and sin of W (2)
-MEASUREMENT_ROW = 8  # fx, fy, cx, cy, u_start, v_start, u_end, v_end
+#: Packed column layouts of :func:`line_reprojection_errors` (one column per factor).
+POSE_ROWS = 12  # world_R_camera row-major (9), world_t_camera (3)
+LINE_ROWS = 11  # U row-major (9), cos and sin of W (2)
+MEASUREMENT_ROWS = 8  # fx, fy, cx, cy, u_start, v_start, u_end, v_end
+
+
+class _GrowingColumns:
+    """A ``(rows, n)`` numpy array with amortised appends of columns (``view``: the filled part)."""
+
+    def __init__(self, rows: int, fill: float = np.nan):
+        self._fill = fill
+        self._data = np.full((rows, 16), fill)
+        self.size = 0
+
+    def append(self, column) -> int:
+        """Append ``column``; returns its index."""
+        if self.size == self._data.shape[1]:
+            grown = np.full((self._data.shape[0], 2 * self.size), self._fill)
+            grown[:, : self.size] = self._data
+            self._data = grown
+        self._data[:, self.size] = column
+        self.size += 1
+        return self.size - 1
+
+    @property
+    def view(self) -> np.ndarray:
+        return self._data[:, : self.size]
 
 
 def line_reprojection_errors(
-    pose_rows: np.ndarray,
-    line_rows: np.ndarray,
-    measurement_rows: np.ndarray,
+    poses: np.ndarray,
+    lines: np.ndarray,
+    measurements: np.ndarray,
     *,
     with_jacobians: bool = True,
     degenerate_residual_px: float = DEFAULT_DEGENERATE_RESIDUAL_PX,
@@ -145,12 +168,12 @@ def line_reprojection_errors(
 
     Parameters
     ----------
-    pose_rows
-        ``(n, 12)``: T_world_camera as its rotation (row-major) then translation.
-    line_rows
-        ``(n, 11)``: U (row-major) then ``(cos, sin)`` of W.
-    measurement_rows
-        ``(n, 8)``: ``fx, fy, cx, cy`` then the endpoints ``u_start, v_start, u_end, v_end`` (px).
+    poses
+        ``(12, n)``, component-major: T_world_camera's rotation (row-major) then translation.
+    lines
+        ``(11, n)``: U (row-major) then ``(cos, sin)`` of W.
+    measurements
+        ``(8, n)``: ``fx, fy, cx, cy`` then the endpoints ``u_start, v_start, u_end, v_end`` (px).
 
     Returns
     -------
@@ -158,36 +181,34 @@ def line_reprojection_errors(
         ``(n, 2)`` errors; ``(n, 2, 6)``, ``(n, 2, 3)``, ``(n, 2, 1)`` Jacobians (``None`` unless
         ``with_jacobians``) in GTSAM's tangent orders; ``(n,)`` bool mask of collapsed images.
     """
-    # Component-major inside ((3, n), (3, 3, n)): numpy is fast on long inner axes.
-    pose = np.ascontiguousarray(pose_rows.T)
-    line = np.ascontiguousarray(line_rows.T)
-    measurement = np.ascontiguousarray(measurement_rows.T)
-    R = pose[:9].reshape(3, 3, -1)  # R[i, j]: row i, column j
-    world_t_camera = pose[9:12]
-    Uw = line[:9].reshape(3, 3, -1)
-    c, s = line[9], line[10]
+    # Component-major throughout ((3, n), (3, 3, n)): numpy is fast on long inner axes.
+    R = poses[:9].reshape(3, 3, -1)  # R[i, j]: row i, column j
+    world_t_camera = poses[9:12]
+    Uw = lines[:9].reshape(3, 3, -1)
+    c, s = lines[9], lines[10]
     # Columns of U and the camera centre expressed in the camera's axes (Rᵀ·).
-    Uc = np.einsum("jin,jkn->kin", R, Uw)  # Uc[k] = Rᵀ u_k
+    # Uc[k] = Rᵀ u_k; the error needs u1 and u2 only, the Jacobians u3 too
+    Uc = np.einsum("jin,jkn->kin", R, Uw if with_jacobians else Uw[:, :2])
     tau = np.einsum("jin,jn->in", R, world_t_camera)
-    u1c, u2c, u3c = Uc[0], Uc[1], Uc[2]
+    u1c, u2c = Uc[0], Uc[1]
     tau_x_u2c = _cross(tau, u2c)
     m_c = c * u1c - s * tau_x_u2c
     d_c = s * u2c
 
-    fx, fy, cx, cy = measurement[:4]
+    fx, fy, cx, cy = measurements[:4]
     l1 = fy * m_c[0]
     l2 = fx * m_c[1]
     l3 = fx * fy * m_c[2] - fy * cx * m_c[0] - fx * cy * m_c[1]
 
-    rho_n = np.hypot(m_c[0], m_c[1])
+    rho_n = np.sqrt(m_c[0] * m_c[0] + m_c[1] * m_c[1])
     scale = np.maximum(np.sqrt(np.einsum("in,in->n", m_c, m_c)),
                        np.sqrt(np.einsum("in,in->n", d_c, d_c)))
     degenerate = ~(rho_n > degeneracy_tol * scale)  # also catches NaN
-    rho = np.where(degenerate, 1.0, np.hypot(l1, l2))
+    rho = np.where(degenerate, 1.0, np.sqrt(l1 * l1 + l2 * l2))
     inv_rho = 1.0 / rho
 
-    xs = measurement[4::2]  # (2, n): u of start, end
-    ys = measurement[5::2]
+    xs = measurements[4::2]  # (2, n): u of start, end
+    ys = measurements[5::2]
     e = (xs * l1 + ys * l2 + l3) * inv_rho
     e[:, degenerate] = degenerate_residual_px
     if not with_jacobians:
@@ -205,6 +226,7 @@ def line_reprojection_errors(
     for k in range(RESIDUAL_DIM):
         e_D_pose[:, k, 0:3] = _cross(B[k], m_c).T  # B·[m_c]× (row-wise b × m_c)
         e_D_pose[:, k, 3:6] = _cross(B[k], d_c).T  # B·[d_c]×
+    u3c = Uc[2]
     dm_D_theta = np.stack((-s * _cross(tau, u3c),  # columns ∂m_c/∂θ1, ∂θ2, ∂θ3
                            -c * u3c,
                            c * u2c + s * _cross(tau, u1c)), axis=1)
@@ -255,16 +277,16 @@ class LineReprojectionBatch:
         self._pose_slot: dict[int, int] = {}
         self._pose_keys: list[int] = []
         self._pose_obj: list[gtsam.Pose3 | None] = []
-        self._pose_rows = _GrowingArray((POSE_ROW,))
+        self._pose_columns = _GrowingColumns(POSE_ROWS)
         self._line_slot: dict[tuple[int, int], int] = {}
         self._line_keys: list[tuple[int, int]] = []
         self._u_obj: list[gtsam.Rot3 | None] = []
         self._w_obj: list[gtsam.Rot2 | None] = []
-        self._line_rows = _GrowingArray((LINE_ROW,))
+        self._line_columns = _GrowingColumns(LINE_ROWS)
         # Factors.
         self._f_pose = _GrowingArray((), dtype=np.int64)
         self._f_line = _GrowingArray((), dtype=np.int64)
-        self._f_measurement = _GrowingArray((MEASUREMENT_ROW,))
+        self._f_measurements = _GrowingColumns(MEASUREMENT_ROWS)
         self._f_active = _GrowingArray((), dtype=np.bool_)
         self._level = bytearray()  # per factor: _STALE, _ERROR or _JACOBIANS
         self._e = _GrowingArray((RESIDUAL_DIM,))
@@ -305,17 +327,17 @@ class LineReprojectionBatch:
             pose_slot = self._pose_slot[pose_key] = len(self._pose_keys)
             self._pose_keys.append(pose_key)
             self._pose_obj.append(None)
-            self._pose_rows.append(np.nan)  # never equal: read on first use
+            self._pose_columns.append(np.nan)  # never equal: read on first use
         line_slot = self._line_slot.get((u_key, w_key))
         if line_slot is None:
             line_slot = self._line_slot[(u_key, w_key)] = len(self._line_keys)
             self._line_keys.append((u_key, w_key))
             self._u_obj.append(None)
             self._w_obj.append(None)
-            self._line_rows.append(np.nan)
+            self._line_columns.append(np.nan)
         index = self._f_pose.append(pose_slot)
         self._f_line.append(line_slot)
-        self._f_measurement.append((fx, fy, cx, cy, *start, *end))
+        self._f_measurements.append((fx, fy, cx, cy, *start, *end))
         self._f_active.append(True)
         self._level.append(_STALE)
         results = (self._e, self._J_pose, self._J_u, self._J_w)
@@ -386,8 +408,8 @@ class LineReprojectionBatch:
             matrices = np.array(matrices)
             rows = np.concatenate((matrices[:, :3, :3].reshape(-1, 9), matrices[:, :3, 3]), axis=1)
         else:
-            rows = np.empty((0, POSE_ROW))
-        return present, self._store_changed(self._pose_rows.view, present, slots, rows)
+            rows = np.empty((0, POSE_ROWS))
+        return present, self._store_changed(self._pose_columns.view, present, slots, rows)
 
     def _read_lines(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
         """Read every line slot (U and W) from ``values``; returns (present, changed) masks."""
@@ -411,18 +433,19 @@ class LineReprojectionBatch:
             rows = np.concatenate((np.array(u_matrices).reshape(-1, 9), np.cos(w_angles)[:, None],
                                    np.sin(w_angles)[:, None]), axis=1)
         else:
-            rows = np.empty((0, LINE_ROW))
-        return present, self._store_changed(self._line_rows.view, present, slots, rows)
+            rows = np.empty((0, LINE_ROWS))
+        return present, self._store_changed(self._line_columns.view, present, slots, rows)
 
     @staticmethod
     def _store_changed(cache: np.ndarray, present: np.ndarray, slots: list[int],
                        rows: np.ndarray) -> np.ndarray:
-        """Write the ``rows`` read for ``slots`` into ``cache``; return the mask of changed slots."""
+        """Write the ``rows`` read for ``slots`` into the columns of ``cache``; return the mask of
+        changed slots."""
         changed = np.zeros_like(present)
         if slots:
-            differs = np.any(rows != cache[slots], axis=1)  # NaN rows always differ
+            differs = np.any(rows.T != cache[:, slots], axis=0)  # NaN columns always differ
             changed_slots = np.asarray(slots)[differs]
-            cache[changed_slots] = rows[differs]
+            cache[:, changed_slots] = rows[differs].T
             changed[changed_slots] = True
         return changed
 
@@ -444,8 +467,11 @@ class LineReprojectionBatch:
             todo = slice(None)
         with_jacobians = need == _JACOBIANS
         e, e_D_pose, e_D_U, e_D_W, degenerate = line_reprojection_errors(
-            self._pose_rows.view[f_pose[todo]], self._line_rows.view[f_line[todo]],
-            self._f_measurement.view[todo], with_jacobians=with_jacobians,
+            # np.take keeps the gathered columns C-contiguous (fancy indexing would not)
+            np.take(self._pose_columns.view, f_pose[todo], axis=1),
+            np.take(self._line_columns.view, f_line[todo], axis=1),
+            np.ascontiguousarray(self._f_measurements.view[:, todo]),
+            with_jacobians=with_jacobians,
             degenerate_residual_px=self.degenerate_residual_px,
             degeneracy_tol=self.degeneracy_tol)
         self.degenerate_evaluations += int(np.count_nonzero(degenerate))
