@@ -109,8 +109,6 @@ def noise_free_log():
 @pytest.fixture(scope="module")
 def isam_replay(noisy_log, tmp_path_factory):
     path = tmp_path_factory.mktemp("rrd") / "replay.rrd"
-    per_frame: dict[int, np.ndarray] = {}
-
     with viz.RerunRecorder(path, blueprint=viz.default_blueprint(True)) as recorder:
         result = viz.replay_isam(
             noisy_log.header,
@@ -119,7 +117,7 @@ def isam_replay(noisy_log, tmp_path_factory):
             noisy_log.groundtruth,
             viz.LineColouring.ERROR,
         )
-    return result, Recording(path), per_frame
+    return result, Recording(path), None
 
 
 # --------------------------------------------------------------------------- replay (iSAM2)
@@ -367,7 +365,7 @@ def test_conventions_make_image_and_3d_view_agree(noise_free_log, tmp_path):
     quaternions = rec.series(viz.CAMERA, "Transform3D:quaternion", "frame")
     inliers = rec.series(viz.SEGMENTS_INLIERS, "LineStrips2D:strips", "frame")
     residuals, residuals_unshifted = [], []
-    for frame, truth in zip(noise_free_log.frames, noise_free_log.observations, strict=True):
+    for frame in noise_free_log.frames:
         f = frame.frame
         rotation = quat_xyzw_to_matrix(quaternions[f][0])
         t = np.array(translations[f][0])
