@@ -6,7 +6,10 @@ direction ``d`` and moment ``m = p × d``.
 Metrics
 -------
 - **ATE**: RMSE of the camera positions after an SE(3) Umeyama alignment (rotation and
-  translation, no scale) of the estimated positions onto the true ones.
+  translation, no scale) of the estimated positions onto the true ones. When the true positions
+  are (nearly) collinear — forward motion — the positions leave the rotation about the line
+  of motion free; the rotation is then the chordal mean of ``R_gt R_estᵀ`` over the poses
+  (:func:`rotation_average_alignment`).
 - **RPE**: relative pose error between consecutive matched frames (Δ = 1),
   ``E = (gt_i⁻¹ gt_j)⁻¹ (est_i⁻¹ est_j)``; RMSE of its translation (m) and rotation angle (deg).
   Independent of the alignment.
@@ -101,6 +104,28 @@ def umeyama_alignment(est_xyz: np.ndarray, gt_xyz: np.ndarray) -> Alignment:
     return Alignment(rotation, mu_gt - rotation @ mu_est)
 
 
+def rotation_average_alignment(
+    est_rotations: np.ndarray, gt_rotations: np.ndarray, est_xyz: np.ndarray, gt_xyz: np.ndarray
+) -> Alignment:
+    """Rigid alignment whose rotation is the chordal mean of ``R_gt_i R_est_iᵀ``.
+
+    Used when the positions alone do not fix the rotation (collinear trajectories, e.g. forward
+    motion down a corridor); the translation then maps the centroids onto each other.
+    """
+    total = np.einsum("nij,nkj->ik", gt_rotations, est_rotations)
+    u, _, vt = np.linalg.svd(total)
+    s = np.eye(3)
+    if np.linalg.det(u @ vt) < 0:
+        s[2, 2] = -1.0
+    rotation = u @ s @ vt
+    return Alignment(rotation, gt_xyz.mean(axis=0) - rotation @ est_xyz.mean(axis=0))
+
+
+#: Ratio of the second to the first singular value of the centred positions below which the
+#: positions are treated as collinear and the alignment's rotation comes from the orientations.
+COLLINEAR_RATIO = 1e-2
+
+
 def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else math.nan
 
@@ -141,7 +166,16 @@ def evaluate(
     if frames:
         est_xyz = np.array([np.asarray(poses[f].translation()) for f in frames])
         gt_xyz = np.array([np.asarray(groundtruth.poses[f].translation()) for f in frames])
-        alignment = umeyama_alignment(est_xyz, gt_xyz)
+        singular = np.linalg.svd(gt_xyz - gt_xyz.mean(axis=0), compute_uv=False)
+        if len(frames) >= 3 and singular[1] > COLLINEAR_RATIO * singular[0]:
+            alignment = umeyama_alignment(est_xyz, gt_xyz)
+        else:
+            alignment = rotation_average_alignment(
+                np.array([poses[f].rotation().matrix() for f in frames]),
+                np.array([groundtruth.poses[f].rotation().matrix() for f in frames]),
+                est_xyz,
+                gt_xyz,
+            )
         residual = np.linalg.norm(alignment.apply_point(est_xyz) - gt_xyz, axis=1)
         ate_rmse = float(np.sqrt(np.mean(residual**2)))
         ate_max = float(residual.max())

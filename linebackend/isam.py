@@ -77,6 +77,8 @@ class UpdateStats:
     removed_factors: int
     variables: int
     relinearized: int
+    reeliminated: int
+    batch_reorder: bool
     full_relinearisation: bool
 
 
@@ -133,6 +135,8 @@ class IsamRunner:
             self._gate(None if full else increment.records, readmit=full)
         variables = self.estimate.size()
         relinearized = result.getVariablesRelinearized() if result is not None else variables
+        reeliminated = result.getVariablesReeliminated() if result is not None else variables
+        batch_reorder = bool(result.getBatchReorderTriggered()) if result is not None else True
         stats = UpdateStats(
             frame=int(frame.frame),
             update_seconds=update_seconds,
@@ -141,6 +145,8 @@ class IsamRunner:
             removed_factors=len(removals),
             variables=variables,
             relinearized=relinearized,
+            reeliminated=reeliminated,
+            batch_reorder=batch_reorder,
             full_relinearisation=relinearized >= FULL_RELINEARISATION_FRACTION * variables
             and variables > 0,
         )
@@ -328,6 +334,10 @@ class IsamRunner:
             "step_median_s": float(np.median(step)),
             "step_p95_s": float(np.percentile(step, 95)),
             "full_relinearisations": int(sum(u.full_relinearisation for u in self.updates)),
+            "batch_reorders": int(sum(u.batch_reorder for u in self.updates)),
+            "relinearized_fraction_median": float(
+                np.median([u.relinearized / max(u.variables, 1) for u in self.updates])
+            ),
         }
 
 

@@ -82,6 +82,11 @@ class MapLine:
     inliers: int
     covariance: np.ndarray | None = None
 
+    @property
+    def endpoints(self) -> np.ndarray:
+        """Alias of ``endpoints_world`` (the map file's key)."""
+        return self.endpoints_world
+
 
 @dataclass(frozen=True, eq=False)
 class LineMap:

@@ -79,8 +79,12 @@ def line_reprojection_errors(
     measurement_rows = np.empty((n, 8))
     measurement_rows[:, :4] = intrinsics_fx_fy_cx_cy
     measurement_rows[:, 4:] = segments_px
+    # The factor module takes component-major arrays, (12, n), (11, n) and (8, n).
     return _line_reprojection.line_reprojection_errors(
-        pose_rows, line_rows, measurement_rows, with_jacobians=with_jacobians
+        np.ascontiguousarray(pose_rows.T),
+        np.ascontiguousarray(line_rows.T),
+        np.ascontiguousarray(measurement_rows.T),
+        with_jacobians=with_jacobians,
     )
 
 
@@ -450,7 +454,9 @@ def triangulate_line(
         d, m = _conditioned_line(planes[inliers], centre, scale)
         if not np.all(np.isfinite(d)):
             return result(TriangulationStatus.DEGENERATE, angle=angle)
-    if not inliers.all() and uncertain(d, m):
+    # Again at the refined line: a wrong linear solution can look certain (measured: forward
+    # motion towards a distant vertical line gave a linear solution 86° off that passed).
+    if uncertain(d, m):
         return result(TriangulationStatus.UNCERTAIN, d, m, angle)
     lambdas, depths = endpoint_points_on_line(
         K, rotations[inliers], centres[inliers], segments[inliers], d, m

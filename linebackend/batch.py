@@ -1,0 +1,215 @@
+"""Batch refinement: Levenberg–Marquardt over the whole graph, outlier rounds, marginals.
+
+Conventions: poses ``gtsam.Pose3`` T_world_camera (right perturbation, ξ = [ω, v]); lines as
+(U: Rot3, W: Rot2) with tangent [θ (3), φ (1)] (see :mod:`linebackend.graph`).
+
+:func:`run_batch` optimises every active factor of a :class:`~linebackend.graph.GraphBuilder`
+from given initial values (the iSAM2 estimate, or the pose guesses plus triangulation), then
+applies the same χ² gate as the iSAM2 runner (``|e|²/σ² > outlier_chi2`` removes an
+observation, ``< readmit_chi2`` readmits a removed or triangulation-rejected one) and
+re-optimises, for at most ``outlier_rounds`` rounds or until nothing changes. With
+``fix_poses`` every pose gets a prior of σ = ``fixed_pose_sigma`` (1e-9 rad / m) at its initial
+value: a line-only refinement (the poses move by less than ~1e-9). With ``covariances`` the
+marginal covariances come from ``gtsam.Marginals`` at the optimum: 6×6 per pose (tangent
+[ω, v]) and the 4×4 joint of (U, W) per line (tangent [θ, φ]).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from linebackend.factors.keys import line_u_key, line_w_key, pose_key
+from linebackend.graph import CHI2_2DOF, POSE_DOF, FactorKind, GraphBuilder, ObservationState
+
+#: Dimension of the line tangent [θ (3), φ (1)].
+LINE_DOF = 4
+
+
+@dataclass(frozen=True)
+class BatchConfig:
+    """Levenberg–Marquardt and gate parameters of the batch refinement."""
+
+    max_iterations: int = 50
+    relative_error_tol: float = 1e-8
+    absolute_error_tol: float = 1e-14
+    outlier_rounds: int = 2
+    outlier_chi2: float = CHI2_2DOF[0.999]
+    readmit_chi2: float = CHI2_2DOF[0.99]
+    fix_poses: bool = False
+    fixed_pose_sigma: float = 1e-9
+    covariances: bool = False
+
+
+@dataclass(eq=False)
+class BatchResult:
+    """Estimate and diagnostics of :func:`run_batch`."""
+
+    estimate: gtsam.Values
+    iterations: int
+    initial_error: float
+    final_error: float
+    iteration_costs: list[float] = field(default_factory=list)
+    outliers_removed: int = 0
+    readmitted: int = 0
+    landmarks_dropped: int = 0
+    pose_covariances: dict[int, np.ndarray] = field(default_factory=dict)
+    line_covariances: dict[int, np.ndarray] = field(default_factory=dict)
+    seconds: float = 0.0
+    marginals_seconds: float = 0.0
+
+
+def active_graph(builder: GraphBuilder) -> gtsam.NonlinearFactorGraph:
+    """Return the graph of every active factor record of ``builder``."""
+    graph = gtsam.NonlinearFactorGraph()
+    for index in builder.active_records():
+        graph.add(builder.records[index].factor)
+    return graph
+
+
+def _restrict(values: gtsam.Values, keys) -> gtsam.Values:
+    out = gtsam.Values()
+    for key in keys:
+        symbol = chr(gtsam.Symbol(key).chr())
+        if symbol == "x":
+            out.insert(key, values.atPose3(key))
+        elif symbol == "u":
+            out.insert(key, values.atRot3(key))
+        else:
+            out.insert(key, values.atRot2(key))
+    return out
+
+
+def _optimise(graph, initial, config, costs):
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(config.max_iterations)
+    params.setRelativeErrorTol(config.relative_error_tol)
+    params.setAbsoluteErrorTol(config.absolute_error_tol)
+
+    def hook(iteration, error_before, error_after):
+        costs.append(float(error_after))
+
+    params.iterationHook = hook
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    estimate = optimizer.optimize()
+    return estimate, optimizer.iterations()
+
+
+def _gate(
+    builder: GraphBuilder, estimate: gtsam.Values, config: BatchConfig
+) -> tuple[int, int, int]:
+    removed = readmitted = dropped = 0
+    candidates = [
+        (r.line_id, r.observation, i)
+        for i, r in enumerate(builder.records)
+        if r.active and r.kind is FactorKind.LINE
+    ]
+    if candidates:
+        chi2 = builder.whitened_chi2([(j, o) for j, o, _ in candidates], estimate)
+        touched = set()
+        for (line_id, obs, index), value in zip(candidates, chi2, strict=True):
+            if value > config.outlier_chi2:
+                builder.deactivate(index)
+                builder.tracks[line_id].states[obs] = ObservationState.REMOVED
+                removed += 1
+                touched.add(line_id)
+        for line_id in touched:
+            if builder.tracks[line_id].active_count() < builder.config.triangulation.min_views:
+                builder.drop_landmark(line_id)
+                dropped += 1
+    pairs = [
+        (j, obs)
+        for j in builder.landmarks()
+        for obs, state in enumerate(builder.tracks[j].states)
+        if state in (ObservationState.REMOVED, ObservationState.REJECTED)
+    ]
+    if pairs:
+        chi2 = builder.whitened_chi2(pairs, estimate)
+        for (line_id, obs), value in zip(pairs, chi2, strict=True):
+            if value < config.readmit_chi2:
+                builder._line_record(builder.tracks[line_id], obs)
+                readmitted += 1
+    return removed, readmitted, dropped
+
+
+def run_batch(
+    builder: GraphBuilder,
+    initial: gtsam.Values,
+    config: BatchConfig = BatchConfig(),  # noqa: B008 - frozen dataclass
+) -> BatchResult:
+    """Optimise the builder's active graph from ``initial`` (see the module docstring)."""
+    start = time.perf_counter()
+    costs: list[float] = []
+    estimate = initial
+    iterations = 0
+    removed = readmitted = dropped = 0
+    initial_error = None
+    for round_index in range(config.outlier_rounds + 1):
+        graph = active_graph(builder)
+        values = _restrict(estimate, graph.keyVector())
+        if config.fix_poses:
+            noise = gtsam.noiseModel.Isotropic.Sigma(POSE_DOF, config.fixed_pose_sigma)
+            for f in builder.frames:
+                key = pose_key(f)
+                if values.exists(key):
+                    graph.add(gtsam.PriorFactorPose3(key, initial.atPose3(key), noise))
+        if initial_error is None:
+            initial_error = float(graph.error(values))
+            costs.append(initial_error)
+        estimate, its = _optimise(graph, values, config, costs)
+        iterations += its
+        if round_index == config.outlier_rounds:
+            break
+        r, a, d = _gate(builder, estimate, config)
+        removed, readmitted, dropped = removed + r, readmitted + a, dropped + d
+        if r == 0 and a == 0:
+            break
+    result = BatchResult(
+        estimate=estimate,
+        iterations=iterations,
+        initial_error=float(initial_error),
+        final_error=float(active_graph(builder).error(estimate)),
+        iteration_costs=costs,
+        outliers_removed=removed,
+        readmitted=readmitted,
+        landmarks_dropped=dropped,
+    )
+    if config.covariances:
+        t0 = time.perf_counter()
+        graph = active_graph(builder)
+        if config.fix_poses:
+            noise = gtsam.noiseModel.Isotropic.Sigma(POSE_DOF, config.fixed_pose_sigma)
+            for f in builder.frames:
+                graph.add(gtsam.PriorFactorPose3(pose_key(f), initial.atPose3(pose_key(f)), noise))
+        result.pose_covariances, result.line_covariances = marginal_covariances(
+            graph, estimate, builder.frames, builder.landmarks()
+        )
+        result.marginals_seconds = time.perf_counter() - t0
+    result.seconds = time.perf_counter() - start
+    return result
+
+
+def marginal_covariances(
+    graph: gtsam.NonlinearFactorGraph,
+    estimate: gtsam.Values,
+    frames: list[int],
+    line_ids: list[int],
+) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """Marginal covariances: ``{frame: 6×6}`` ([ω, v]) and ``{line: 4×4}`` ([θ, φ])."""
+    marginals = gtsam.Marginals(graph, estimate)
+    poses = {f: np.asarray(marginals.marginalCovariance(pose_key(f))) for f in frames}
+    lines = {}
+    for j in line_ids:
+        u, w = line_u_key(j), line_w_key(j)
+        keys = gtsam.KeyVector([u, w])
+        joint = marginals.jointMarginalCovariance(keys)
+        cov = np.empty((LINE_DOF, LINE_DOF))
+        cov[:3, :3] = joint.at(u, u)
+        cov[:3, 3:] = joint.at(u, w)
+        cov[3:, :3] = joint.at(w, u)
+        cov[3:, 3:] = joint.at(w, w)
+        lines[j] = cov
+    return poses, lines

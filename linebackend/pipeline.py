@@ -1,0 +1,387 @@
+"""The backend as a small Python API: read a log, refine it, get and write the map.
+
+The log is refined by iSAM2, batch or odometry only; the map and the trajectory come back as
+typed objects (:class:`RefineResult`) and are written atomically (:func:`write_outputs`).
+
+Conventions: poses ``gtsam.Pose3`` T_world_camera; lines Plücker (unit d, m = p × d) in the
+world; quaternions in files [qx, qy, qz, qw].
+
+Example
+-------
+>>> from linebackend.pipeline import RefineConfig, Mode, refine_log, write_outputs
+>>> result = refine_log("run.jsonl", config=RefineConfig(mode=Mode.ISAM2))  # doctest: +SKIP
+>>> result.stats.landmarks, result.line_map.lines[0].direction           # doctest: +SKIP
+>>> write_outputs(result, "map.json", "trajectory.txt")                   # doctest: +SKIP
+
+Modes (:class:`Mode`): ``isam2`` (default) runs :class:`~linebackend.isam.IsamRunner` frame by
+frame; ``batch`` builds the same graph from the pose guesses plus triangulation and runs
+Levenberg–Marquardt (:func:`~linebackend.batch.run_batch`; ``batch_init=isam2`` starts it from
+the iSAM2 estimate instead); ``odometry`` stops after the graph building: the dead-reckoned
+poses and the lines triangulated at them (the "odometry alone" reference).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import os
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import gtsam
+import numpy as np
+
+from linebackend.batch import BatchConfig, active_graph, marginal_covariances, run_batch
+from linebackend.errors import InputError
+from linebackend.factors.keys import line_u_key, line_w_key, pose_key
+from linebackend.graph import (
+    GraphBuilder,
+    GraphConfig,
+    ObservationState,
+    line_from_orthonormal,
+    orthonormal_from_line,
+)
+from linebackend.isam import IsamConfig, IsamRunner
+from linebackend.map_io import LineMap, MapLine, MapPose, write_map, write_tum
+from linebackend.triangulation import endpoint_points_on_line
+from linebackend.types import Frame, SegmentLogHeader
+
+ProgressCallback = Callable[[int, int], None]
+
+
+class Mode(enum.Enum):
+    """How the log is refined."""
+
+    ISAM2 = "isam2"
+    BATCH = "batch"
+    ODOMETRY = "odometry"
+
+
+class BatchInit(enum.Enum):
+    """Where the batch refinement starts."""
+
+    GUESS = "guess"  # pose guesses (dead reckoning) and the lines triangulated at them
+    ISAM2 = "isam2"  # the iSAM2 estimate
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Everything :func:`refine_frames` needs besides the log."""
+
+    mode: Mode = Mode.ISAM2
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    isam: IsamConfig = field(default_factory=IsamConfig)
+    batch: BatchConfig = field(default_factory=BatchConfig)
+    batch_init: BatchInit = BatchInit.ISAM2
+    covariances: bool = False
+
+
+@dataclass(frozen=True)
+class RefineStats:
+    """Statistics of one refinement (written as the map's ``stats``)."""
+
+    mode: str
+    frames: int
+    landmarks: int
+    observations: int
+    inlier_observations: int
+    outliers_removed: int
+    readmitted: int
+    landmarks_dropped: int
+    rejected_at_initialisation: int
+    unassociated_segments: int
+    tracks: int
+    tracks_never_initialised: int
+    never_initialised_reasons: dict[str, int]
+    never_initialised_track_ids: list[int]
+    observed_track_ids: list[int]
+    final_cost: float
+    reprojection_rmse_px: float
+    isam_recoveries: int
+    full_relinearisations: int
+    update_median_s: float
+    update_p95_s: float
+    lm_iterations: int
+    stage_seconds: dict[str, float]
+    warnings: list[str]
+
+    def to_json(self) -> dict[str, Any]:
+        """Return the stats as a JSON-ready dict (non-finite floats become ``None``)."""
+        out = dataclasses.asdict(self)
+        for key, value in out.items():
+            if isinstance(value, float) and not math.isfinite(value):
+                out[key] = None
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class RefineResult:
+    """The refined map, its statistics and per-step diagnostics."""
+
+    line_map: LineMap
+    stats: RefineStats
+    update_seconds: tuple[float, ...] = ()
+    iteration_costs: tuple[float, ...] = ()
+
+    @property
+    def trajectory(self) -> tuple[MapPose, ...]:
+        """The estimated poses (T_world_camera), in frame order."""
+        return self.line_map.poses
+
+
+def _mode(value: Mode | str) -> Mode:
+    try:
+        return value if isinstance(value, Mode) else Mode(str(value))
+    except ValueError:
+        raise InputError(f"unknown mode {value!r} (isam2, batch, odometry)") from None
+
+
+def _line_map(
+    builder: GraphBuilder,
+    estimate: gtsam.Values,
+    pose_covariances: dict[int, np.ndarray],
+    line_covariances: dict[int, np.ndarray],
+    stats: dict[str, Any],
+    use_initial_lines: bool,
+) -> LineMap:
+    poses = tuple(
+        MapPose(
+            frame=f,
+            stamp=builder.stamps[f],
+            world_T_camera=estimate.atPose3(pose_key(f)),
+            covariance=pose_covariances.get(f),
+        )
+        for f in builder.frames
+    )
+    pose_by_frame = {p.frame: p.world_T_camera for p in poses}
+    lines = []
+    for j in sorted(builder.landmarks()):
+        if use_initial_lines:
+            d, m = builder.initial_lines[j]
+        else:
+            if not estimate.exists(line_u_key(j)):
+                continue
+            d, m = line_from_orthonormal(
+                estimate.atRot3(line_u_key(j)), estimate.atRot2(line_w_key(j))
+            )
+        track = builder.tracks[j]
+        inliers = [i for i, s in enumerate(track.states) if s is ObservationState.ACTIVE]
+        if not inliers:
+            continue
+        rotations = np.array([pose_by_frame[track.frames[i]].rotation().matrix() for i in inliers])
+        centres = np.array(
+            [np.asarray(pose_by_frame[track.frames[i]].translation()) for i in inliers]
+        )
+        segments = np.array([track.segments_px[i] for i in inliers])
+        lambdas, _ = endpoint_points_on_line(builder.K, rotations, centres, segments, d, m)
+        lambdas = lambdas[np.isfinite(lambdas)]
+        p0 = np.cross(d, m)
+        if len(lambdas):
+            extent = np.array([p0 + lambdas.min() * d, p0 + lambdas.max() * d])
+        else:
+            extent = np.array([p0, p0])
+        if not (np.all(np.isfinite(d)) and np.all(np.isfinite(m)) and np.all(np.isfinite(extent))):
+            continue
+        lines.append(
+            MapLine(
+                id=j,
+                direction=d,
+                moment=m,
+                endpoints_world=extent,
+                observations=len(track.frames),
+                inliers=len(inliers),
+                covariance=line_covariances.get(j),
+            )
+        )
+    return LineMap(poses=poses, lines=tuple(lines), stats=stats)
+
+
+def _reprojection_rmse(builder: GraphBuilder, estimate: gtsam.Values, initial_lines: bool) -> float:
+    pairs = [
+        (j, obs)
+        for j in builder.landmarks()
+        for obs, s in enumerate(builder.tracks[j].states)
+        if s is ObservationState.ACTIVE
+    ]
+    if not pairs:
+        return math.nan
+    if initial_lines:
+        values = gtsam.Values()
+        for f in builder.frames:
+            values.insert(pose_key(f), estimate.atPose3(pose_key(f)))
+        for j in builder.landmarks():
+            U, W = orthonormal_from_line(*builder.initial_lines[j])
+            values.insert(line_u_key(j), U)
+            values.insert(line_w_key(j), W)
+        estimate = values
+    chi2 = builder.whitened_chi2(pairs, estimate)
+    # chi2 = |e|²/σ² over 2 endpoints: per-endpoint RMSE in pixels
+    return float(np.sqrt(np.mean(chi2) / 2.0) * builder.pixel_sigma)
+
+
+def refine_frames(
+    header: SegmentLogHeader,
+    frames: Iterable[Frame],
+    config: RefineConfig = RefineConfig(),  # noqa: B008 - frozen dataclass
+    progress: ProgressCallback | None = None,
+    total_frames: int | None = None,
+) -> RefineResult:
+    """Refine the frames of a log (see the module docstring for the modes)."""
+    mode = _mode(config.mode)
+    t_start = time.perf_counter()
+    stage: dict[str, float] = {}
+    builder = GraphBuilder(header, config.graph)
+    frames = list(frames) if total_frames is None and not isinstance(frames, Sequence) else frames
+    total = total_frames if total_frames is not None else len(frames)  # type: ignore[arg-type]
+    runner = None
+    estimate = gtsam.Values()
+    update_seconds: list[float] = []
+    costs: list[float] = []
+    warnings_list: list[str] = []
+    lm_iterations = 0
+    outliers = readmitted = dropped = 0
+    pose_cov: dict[int, np.ndarray] = {}
+    line_cov: dict[int, np.ndarray] = {}
+
+    use_isam = mode is Mode.ISAM2 or (mode is Mode.BATCH and config.batch_init is BatchInit.ISAM2)
+    t0 = time.perf_counter()
+    if use_isam:
+        runner = IsamRunner(builder, config.isam)
+        for count, frame in enumerate(frames, start=1):
+            runner.step(frame)
+            if progress is not None:
+                progress(count, total)
+        runner.finish()
+        estimate = runner.estimate
+        update_seconds = [u.update_seconds for u in runner.updates]
+        outliers, readmitted, dropped = (
+            runner.outliers_removed,
+            runner.readmitted,
+            runner.landmarks_dropped,
+        )
+        warnings_list.extend(runner.warnings)
+        stage["isam2_s"] = time.perf_counter() - t0
+    else:
+        for count, frame in enumerate(frames, start=1):
+            increment = builder.add_frame(frame)
+            estimate.insert(increment.values)
+            if progress is not None:
+                progress(count, total)
+        stage["build_s"] = time.perf_counter() - t0
+    if not builder.frames:
+        raise InputError("the log has no frames")
+
+    if mode is Mode.BATCH:
+        batch_config = dataclasses.replace(config.batch, covariances=config.covariances)
+        result = run_batch(builder, estimate, batch_config)
+        estimate = result.estimate
+        costs = result.iteration_costs
+        lm_iterations = result.iterations
+        outliers += result.outliers_removed
+        readmitted += result.readmitted
+        dropped += result.landmarks_dropped
+        pose_cov, line_cov = result.pose_covariances, result.line_covariances
+        stage["batch_s"] = result.seconds - result.marginals_seconds
+        if config.covariances:
+            stage["marginals_s"] = result.marginals_seconds
+    elif config.covariances and mode is Mode.ISAM2:
+        t0 = time.perf_counter()
+        pose_cov, line_cov = marginal_covariances(
+            active_graph(builder), estimate, builder.frames, builder.landmarks()
+        )
+        stage["marginals_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    odometry_only = mode is Mode.ODOMETRY
+    if odometry_only:
+        final_cost = math.nan
+    else:
+        final_cost = float(active_graph(builder).error(estimate))
+    never = builder.uninitialised_tracks()
+    reasons: dict[str, int] = {}
+    for reason in never.values():
+        reasons[reason] = reasons.get(reason, 0) + 1
+    tracks = builder.tracks.values()
+    latency = runner.latency_summary() if runner is not None else {}
+    stats = RefineStats(
+        mode=mode.value,
+        frames=len(builder.frames),
+        landmarks=len(builder.landmarks()),
+        observations=sum(len(t.frames) for t in tracks),
+        inlier_observations=sum(t.active_count() for t in tracks),
+        outliers_removed=outliers,
+        readmitted=readmitted,
+        landmarks_dropped=dropped,
+        rejected_at_initialisation=sum(
+            1 for t in tracks for s in t.states if s is ObservationState.REJECTED
+        ),
+        unassociated_segments=builder.unassociated_segments,
+        tracks=len(builder.tracks),
+        tracks_never_initialised=len(never),
+        never_initialised_reasons=reasons,
+        never_initialised_track_ids=sorted(never),
+        observed_track_ids=builder.observed_track_ids(),
+        final_cost=final_cost,
+        reprojection_rmse_px=_reprojection_rmse(builder, estimate, odometry_only),
+        isam_recoveries=runner.recoveries if runner is not None else 0,
+        full_relinearisations=int(latency.get("full_relinearisations", 0)),
+        update_median_s=float(latency.get("update_median_s", math.nan)),
+        update_p95_s=float(latency.get("update_p95_s", math.nan)),
+        lm_iterations=lm_iterations,
+        stage_seconds=stage,
+        warnings=warnings_list,
+    )
+    line_map = _line_map(builder, estimate, pose_cov, line_cov, {}, odometry_only)
+    stage["map_s"] = time.perf_counter() - t0
+    stage["total_s"] = time.perf_counter() - t_start
+    line_map = LineMap(line_map.poses, line_map.lines, stats.to_json())
+    return RefineResult(
+        line_map=line_map,
+        stats=stats,
+        update_seconds=tuple(update_seconds),
+        iteration_costs=tuple(costs),
+    )
+
+
+def refine_log(
+    source: str | os.PathLike | SegmentLogHeader,
+    frames: Iterable[Frame] | None = None,
+    mode: Mode | str | None = None,
+    config: RefineConfig | None = None,
+    progress: ProgressCallback | None = None,
+) -> RefineResult:
+    """Refine a segment log given as a path, or as a header and its frames.
+
+    ``mode`` overrides ``config.mode``.
+    """
+    config = RefineConfig() if config is None else config
+    if mode is not None:
+        config = dataclasses.replace(config, mode=_mode(mode))
+    t0 = time.perf_counter()
+    if isinstance(source, SegmentLogHeader):
+        if frames is None:
+            raise ValueError("refine_log: frames are needed with a header")
+        header = source
+    else:
+        from linebackend.segment_log import read_segment_log
+
+        header, frames, _skipped = read_segment_log(source)
+    read_seconds = time.perf_counter() - t0
+    result = refine_frames(header, frames, config, progress)
+    stats = result.line_map.stats
+    stats["stage_seconds"] = {"read_s": read_seconds, **stats["stage_seconds"]}
+    return result
+
+
+def write_outputs(
+    result: RefineResult,
+    map_path: str | os.PathLike,
+    trajectory_path: str | os.PathLike | None = None,
+) -> None:
+    """Write the map (JSON, version 1) and optionally the TUM trajectory, atomically."""
+    write_map(map_path, result.line_map)
+    if trajectory_path is not None:
+        write_tum(trajectory_path, result.line_map.poses)
