@@ -53,7 +53,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -66,9 +66,6 @@ from linebackend.isam import IsamConfig, IsamRunner, UpdateStats
 from linebackend.map_io import LineMap
 from linebackend.triangulation import endpoint_points_on_line, line_uncertainty
 from linebackend.types import UNASSOCIATED_TRACK_ID, Frame, GroundTruth, SegmentLogHeader
-
-if TYPE_CHECKING:  # pragma: no cover
-    import rerun as rr
 
 #: Shift from the log's pixel convention (origin at the centre of the top-left pixel) to
 #: Rerun's (origin at the top-left corner of the image).
@@ -138,7 +135,7 @@ class WorldUp(enum.Enum):
     Y_DOWN = "y_down"
 
     def view_coordinates(self) -> Any:
-        """The ``rr.ViewCoordinates`` of this convention."""
+        """Return the ``rr.ViewCoordinates`` of this convention."""
         import rerun as rr
 
         if self is WorldUp.Z:
@@ -185,7 +182,7 @@ class LandmarkSnapshot:
 
     @staticmethod
     def empty() -> LandmarkSnapshot:
-        """A snapshot without lines."""
+        """Return a snapshot without lines."""
         return LandmarkSnapshot(
             np.zeros(0, dtype=np.int64),
             np.zeros((0, 3)),
@@ -391,7 +388,10 @@ class FrameImage:
 
 
 def image_line(
-    K: np.ndarray, world_T_camera: gtsam.Pose3, d: np.ndarray, m: np.ndarray  # noqa: N803
+    K: np.ndarray,
+    world_T_camera: gtsam.Pose3,
+    d: np.ndarray,
+    m: np.ndarray,  # noqa: N803
 ) -> np.ndarray:
     """Homogeneous image line ``l ∝ K⁻ᵀ m_c`` (pixels, log convention), ``m_c = Rᵀ(m − t × d)``."""
     matrix = world_T_camera.matrix()
@@ -435,7 +435,8 @@ def frame_image(builder: GraphBuilder, frame: Frame, values: gtsam.Values) -> Fr
             unused.append(segment)
         if (
             pose is not None
-            and state in (ObservationState.ACTIVE, ObservationState.REMOVED, ObservationState.REJECTED)
+            and state
+            in (ObservationState.ACTIVE, ObservationState.REMOVED, ObservationState.REJECTED)
             and values.exists(line_u_key(track_id))
         ):
             d, m = line_from_orthonormal(
@@ -607,7 +608,7 @@ class RerunRecorder:
         groundtruth: GroundTruth | None = None,
         world_up: WorldUp = WorldUp.Z,
     ) -> None:
-        """Static content: conventions, the pinhole, true lines, plot styles."""
+        """Log the static content: conventions, the pinhole, true lines, plot styles."""
         rr = self._rr
         self.rec.log(WORLD, world_up.view_coordinates(), static=True)
         if header is not None:
@@ -652,7 +653,9 @@ class RerunRecorder:
         if len(positions) >= 2:
             self.rec.log(entity, rr.LineStrips3D([positions], colors=[colour]))
         elif len(positions) == 1:
-            self.rec.log(entity, rr.LineStrips3D([np.vstack([positions, positions])], colors=[colour]))
+            self.rec.log(
+                entity, rr.LineStrips3D([np.vstack([positions, positions])], colors=[colour])
+            )
 
     def log_map(
         self,
@@ -688,11 +691,13 @@ class RerunRecorder:
             )
 
     def log_odometry(self, positions_world: np.ndarray) -> None:
-        """The dead-reckoned trajectory (odometry alone)."""
-        self._strip(TRAJECTORY_ODOMETRY, np.asarray(positions_world).reshape(-1, 3), COLOUR_ODOMETRY)
+        """Log the dead-reckoned trajectory (odometry alone)."""
+        self._strip(
+            TRAJECTORY_ODOMETRY, np.asarray(positions_world).reshape(-1, 3), COLOUR_ODOMETRY
+        )
 
     def log_camera(self, world_T_camera: gtsam.Pose3) -> None:
-        """The current camera: ``Transform3D`` (parent from child: camera → world)."""
+        """Log the current camera: ``Transform3D`` (parent from child: camera → world)."""
         rr = self._rr
         q = world_T_camera.rotation().toQuaternion()
         self.rec.log(
@@ -821,7 +826,9 @@ def replay_isam(
     recorder.log_scalar("outliers", runner.outliers_removed)
     recorder.log_image(frame_image(builder, frames[-1], runner.estimate))
     logged.append(final_frame)
-    return ReplayResult(builder, snapshot, runner=runner, values=runner.estimate, frames_logged=logged)
+    return ReplayResult(
+        builder, snapshot, runner=runner, values=runner.estimate, frames_logged=logged
+    )
 
 
 def _log_state(recorder, builder, snapshot, colouring, groundtruth) -> None:
@@ -891,9 +898,7 @@ def replay_batch(
         if previous - error <= relative_tolerance * max(previous, 1e-300):
             break
         previous = error
-    return ReplayResult(
-        builder, snapshot, values=optimizer.values(), iterations_logged=logged
-    )
+    return ReplayResult(builder, snapshot, values=optimizer.values(), iterations_logged=logged)
 
 
 # --------------------------------------------------------------------------- refine hook

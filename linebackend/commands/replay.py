@@ -74,7 +74,9 @@ def run(args: argparse.Namespace) -> int:
     with viz.RerunRecorder(
         args.rrd,
         spawn=args.spawn,
-        blueprint=viz.default_blueprint(groundtruth is not None, iterations=mode is ReplayMode.BATCH),
+        blueprint=viz.default_blueprint(
+            groundtruth is not None, iterations=mode is ReplayMode.BATCH
+        ),
         fallback_path=fallback,
     ) as recorder:
         if mode is ReplayMode.ISAM:
