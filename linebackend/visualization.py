@@ -869,7 +869,10 @@ def replay_batch(
     """Batch Levenberg–Marquardt, logging the map after each iteration (``iteration`` timeline).
 
     Iteration 0 is the initial guess (dead reckoning and the triangulated lines). Stops after
-    ``max_iterations`` or when the error decreases by less than ``relative_tolerance``.
+    ``max_iterations`` or when the error decreases by less than ``relative_tolerance``. Only
+    the first LM round is replayed: the χ² outlier rounds of
+    :func:`linebackend.batch.run_batch` are not (the batch module has no per-iteration hook
+    that hands out the values).
     """
     if not frames:
         raise LineBackendError("the log holds no frames")
