@@ -10,6 +10,9 @@ Metrics
   are (nearly) collinear — forward motion — the positions leave the rotation about the line
   of motion free; the rotation is then the chordal mean of ``R_gt R_estᵀ`` over the poses
   (:func:`rotation_average_alignment`).
+- **ATE Sim(3)**: the same after a similarity alignment (with scale). A monocular line map is
+  determined by exact segments only up to scale; the odometry sets the scale, so with noisy
+  odometry even exact segments leave a small scale error that only this variant removes.
 - **RPE**: relative pose error between consecutive matched frames (Δ = 1),
   ``E = (gt_i⁻¹ gt_j)⁻¹ (est_i⁻¹ est_j)``; RMSE of its translation (m) and rotation angle (deg).
   Independent of the alignment.
@@ -61,6 +64,7 @@ class EvaluationReport:
     poses_matched: int
     ate_rmse_m: float
     ate_max_m: float
+    ate_sim3_rmse_m: float
     rpe_translation_rmse_m: float
     rpe_rotation_rmse_deg: float
     line_angle_deg_median: float
@@ -80,6 +84,24 @@ class EvaluationReport:
                 value = None
             out[key] = value
         return out
+
+
+def umeyama_scale_rmse(est_xyz: np.ndarray, gt_xyz: np.ndarray) -> float:
+    """Position RMSE after a Sim(3) Umeyama alignment (rotation, translation and scale)."""
+    est = np.asarray(est_xyz, dtype=float).reshape(-1, 3)
+    gt = np.asarray(gt_xyz, dtype=float).reshape(-1, 3)
+    mu_est, mu_gt = est.mean(axis=0), gt.mean(axis=0)
+    x, y = est - mu_est, gt - mu_gt
+    cov = y.T @ x / len(est)
+    u, sv, vt = np.linalg.svd(cov)
+    s = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        s[2, 2] = -1.0
+    rotation = u @ s @ vt
+    variance = float(np.mean(np.sum(x * x, axis=1)))
+    scale = float(np.trace(np.diag(sv) @ s) / variance) if variance > 0 else 1.0
+    residual = y - scale * x @ rotation.T
+    return float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
 
 
 def umeyama_alignment(est_xyz: np.ndarray, gt_xyz: np.ndarray) -> Alignment:
@@ -179,9 +201,10 @@ def evaluate(
         residual = np.linalg.norm(alignment.apply_point(est_xyz) - gt_xyz, axis=1)
         ate_rmse = float(np.sqrt(np.mean(residual**2)))
         ate_max = float(residual.max())
+        ate_sim3 = umeyama_scale_rmse(est_xyz, gt_xyz) if len(frames) >= 3 else math.nan
     else:
         alignment = Alignment(np.eye(3), np.zeros(3))
-        ate_rmse = ate_max = math.nan
+        ate_rmse = ate_max = ate_sim3 = math.nan
 
     rpe_t, rpe_r = [], []
     for f_i, f_j in zip(frames[:-1], frames[1:], strict=True):
@@ -210,6 +233,7 @@ def evaluate(
         poses_matched=len(frames),
         ate_rmse_m=ate_rmse,
         ate_max_m=ate_max,
+        ate_sim3_rmse_m=ate_sim3,
         rpe_translation_rmse_m=rpe_t_rmse,
         rpe_rotation_rmse_deg=rpe_r_rmse,
         line_angle_deg_median=_percentile(angles, 50),

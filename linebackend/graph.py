@@ -64,6 +64,11 @@ LINE_DOF = 4
 #: Dimension of a line reprojection residual (two endpoint distances).
 LINE_RESIDUAL_DIM = 2
 
+#: Pixel σ of the gates when a log states σ = 0.
+NOMINAL_PIXEL_SIGMA = 1.0
+#: Smallest pixel σ of the line factors (a log with σ = 0 gets this).
+MIN_PIXEL_SIGMA = 0.05
+
 #: χ² quantiles with 2 degrees of freedom, for the outlier gate.
 CHI2_2DOF = {0.95: 5.991, 0.99: 9.210, 0.995: 10.597, 0.999: 13.816}
 
@@ -236,9 +241,14 @@ class GraphBuilder:
         self._intrinsics = np.array(
             [header.camera.fx, header.camera.fy, header.camera.cx, header.camera.cy]
         )
-        self.pixel_sigma = float(
-            header.pixel_sigma if config.pixel_sigma is None else config.pixel_sigma
-        )
+        sigma = header.pixel_sigma if config.pixel_sigma is None else config.pixel_sigma
+        # σ weighs the line factors; a log claiming σ = 0 (exact synthetic segments) gets
+        # MIN_PIXEL_SIGMA, so that exact lines dominate the odometry. The gates (triangulation
+        # uncertainty, χ²) use at least the nominal 1 px, so that numerical noise and the not yet
+        # converged estimate of an exact log are not taken for outliers.
+        sigma = float(sigma) if sigma is not None and sigma > 0 else 0.0
+        self.pixel_sigma = max(sigma, MIN_PIXEL_SIGMA)
+        self.gate_sigma = max(sigma, NOMINAL_PIXEL_SIGMA) if sigma == 0.0 else sigma
         base = gtsam.noiseModel.Isotropic.Sigma(LINE_RESIDUAL_DIM, self.pixel_sigma)
         if config.robust_kernel is RobustKernel.HUBER:
             self.line_noise = gtsam.noiseModel.Robust.Create(
@@ -258,7 +268,7 @@ class GraphBuilder:
         )
         self.gauge_noise = gtsam.noiseModel.Isotropic.Sigma(POSE_DOF, config.gauge_sigma)
         self._triangulation = dataclasses.replace(
-            config.triangulation, pixel_sigma=self.pixel_sigma
+            config.triangulation, pixel_sigma=self.gate_sigma
         )
         self.records: list[FactorRecord] = []
         self.tracks: dict[int, Track] = {}
@@ -490,7 +500,7 @@ class GraphBuilder:
     # -- gating support --------------------------------------------------------------------------
 
     def whitened_chi2(self, pairs: list[tuple[int, int]], estimate: gtsam.Values) -> np.ndarray:
-        """``|e|²/σ²`` of observations ``(line_id, obs)`` at ``estimate`` (landmark present)."""
+        """``|e|²/σ²`` (σ = the gate σ) of observations ``(line_id, obs)`` at ``estimate``."""
         if not pairs:
             return np.zeros(0)
         n = len(pairs)
@@ -527,7 +537,17 @@ class GraphBuilder:
             segments,
             with_jacobians=False,
         )
-        return np.einsum("ni,ni->n", e, e) / self.pixel_sigma**2
+        return np.einsum("ni,ni->n", e, e) / self.gate_sigma**2
+
+    def add_pose_regulariser(self, frame: int, world_T_camera: gtsam.Pose3) -> int:
+        """Add a weak prior (the pose-prior σ) on a pose; used to recover from a singular update."""
+        return self._add_record(
+            FactorRecord(
+                FactorKind.POSE_PRIOR,
+                gtsam.PriorFactorPose3(pose_key(frame), world_T_camera, self.pose_prior_noise),
+                frame=frame,
+            )
+        )
 
     def queue_readmission(self, line_id: int, obs: int) -> None:
         """Add observation ``obs`` of ``line_id`` back as a factor in the next increment."""

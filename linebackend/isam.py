@@ -19,8 +19,9 @@ removes the then unused variables).
 
 ``IndeterminantLinearSystemException`` (a ``RuntimeError`` "Indeterminate linear system ...
 near variable ... (Symbol: u12)") is prevented by the triangulation gates and, if it still
-happens, caught: the named landmark (or, for a pose, the landmarks new in this update) is
-dropped with a warning, and a fresh ISAM2 is rebuilt from all remaining active factors at the
+happens, caught: the named landmark is dropped with a warning (for a pose: the landmarks new in
+this update are dropped; if that does not help, the pose gets a weak prior, the pose-prior σ,
+at its current estimate), and a fresh ISAM2 is rebuilt from all remaining active factors at the
 last estimate, so nothing else is lost.
 
 At the end (:meth:`IsamRunner.finish`) the removals are applied and the estimate is polished
@@ -238,13 +239,12 @@ class IsamRunner:
                 victims = [int(match.group(2))]
             elif new_landmarks:
                 victims = list(new_landmarks)
-            else:
-                victims = [
-                    j
-                    for j in self.builder.landmarks()
-                    if self.builder.tracks[j].active_count()
-                    < self.builder.config.triangulation.min_views + 1
-                ]
+            elif match and match.group(1) == "x":
+                # A pose: regularise it weakly at its current estimate (the pose-prior σ).
+                frame = int(match.group(2))
+                key = gtsam.symbol("x", frame)
+                if estimate.exists(key):
+                    self.builder.add_pose_regulariser(frame, estimate.atPose3(key))
             for line_id in victims:
                 if line_id in self.builder.tracks and not self.builder.tracks[line_id].dropped:
                     self.builder.drop_landmark(line_id)

@@ -219,7 +219,7 @@ def _reprojection_rmse(builder: GraphBuilder, estimate: gtsam.Values, initial_li
         estimate = values
     chi2 = builder.whitened_chi2(pairs, estimate)
     # chi2 = |e|²/σ² over 2 endpoints: per-endpoint RMSE in pixels
-    return float(np.sqrt(np.mean(chi2) / 2.0) * builder.pixel_sigma)
+    return float(np.sqrt(np.mean(chi2) / 2.0) * builder.gate_sigma)
 
 
 def refine_frames(
