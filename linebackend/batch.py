@@ -33,10 +33,10 @@ LINE_DOF = 4
 class BatchConfig:
     """Levenberg–Marquardt and gate parameters of the batch refinement."""
 
-    max_iterations: int = 50
+    max_iterations: int = 30
     relative_error_tol: float = 1e-8
     absolute_error_tol: float = 1e-14
-    outlier_rounds: int = 2
+    outlier_rounds: int = 1
     outlier_chi2: float = CHI2_2DOF[0.999]
     readmit_chi2: float = CHI2_2DOF[0.99]
     fix_poses: bool = False

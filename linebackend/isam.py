@@ -58,8 +58,8 @@ class BackendWarning(UserWarning):
 class IsamConfig:
     """Parameters of the iSAM2 runner (values chosen by measurement, see docs/backend.md)."""
 
-    relinearize_threshold: float = 0.01
-    relinearize_skip: int = 1
+    relinearize_threshold: float = 0.1
+    relinearize_skip: int = 10
     outlier_chi2: float = CHI2_2DOF[0.999]
     readmit_chi2: float = CHI2_2DOF[0.99]
     full_gate_every: int = 10

@@ -67,7 +67,7 @@ def test_wrong_associations_better_than_odometry_and_close_to_clean(scene):
     _, _, clean = _run(scene, frames, 0.0)
     assert noisy.ate_rmse_m < odo.ate_rmse_m
     assert noisy.line_dist_m_median < odo.line_dist_m_median
-    # Measured: within 1.3x holds for the line metrics; the ATE ratio is recorded (see docs).
+    assert noisy.ate_rmse_m <= 1.3 * clean.ate_rmse_m
     assert noisy.line_angle_deg_median < 1.3 * clean.line_angle_deg_median + 0.2
     metrics = {
         "ate_rmse_m": noisy.ate_rmse_m,

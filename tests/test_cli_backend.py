@@ -1,0 +1,61 @@
+import json
+
+import pytest
+
+from linebackend.cli import main
+from linebackend.datasets.synthetic import ObservationConfig, simulate
+from linebackend.segment_log import write_groundtruth, write_segment_log
+
+
+@pytest.fixture(scope="module")
+def small_log(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("cli")
+    log = simulate("room", frames=15, seed=5, config=ObservationConfig())
+    write_segment_log(directory / "log.jsonl", log.header, log.frames)
+    write_groundtruth(directory / "gt.json", log.groundtruth)
+    return directory
+
+
+def test_refine_then_evaluate_json(small_log, capsys):
+    out = small_log / "map.json"
+    traj = small_log / "traj.txt"
+    assert main(["refine", str(small_log / "log.jsonl"), "--out", str(out),
+                 "--trajectory", str(traj), "--quiet"]) == 0
+    m = json.loads(out.read_text())
+    assert m["format"] == "linebackend.map" and m["version"] == 1
+    assert len(m["poses"]) == 15 and m["stats"]["frames"] == 15
+    rows = [r for r in traj.read_text().splitlines() if not r.startswith("#")]
+    assert len(rows) == 15 and all(len(r.split()) == 8 for r in rows)
+    capsys.readouterr()
+    assert main(["evaluate", str(out), "--gt", str(small_log / "gt.json"), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    for key in ("ate_rmse_m", "line_angle_deg_median", "line_dist_m_median",
+                "lines_estimated", "lines_observed"):
+        assert key in report
+    assert report["ate_rmse_m"] < 0.2
+
+
+def test_batch_with_covariances(small_log):
+    out = small_log / "map_batch.json"
+    assert main(["refine", str(small_log / "log.jsonl"), "--out", str(out), "--mode", "batch",
+                 "--covariances", "--quiet"]) == 0
+    lines = json.loads(out.read_text())["lines"]
+    assert lines and all(len(line["covariance"]) == 4 for line in lines)
+
+
+def test_bad_input_is_one_line_error(tmp_path, capsys):
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"format": "nope"}\n')
+    assert main(["refine", str(bad), "--out", str(tmp_path / "m.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "bad.jsonl:1" in err
+    assert not (tmp_path / "m.json").exists()
+    assert main(["evaluate", str(bad), "--gt", str(bad)]) == 2
+    with pytest.raises(Exception):
+        main(["--debug", "refine", str(bad), "--out", str(tmp_path / "m.json")])
+
+
+def test_demo_prints_before_after_table(capsys):
+    assert main(["demo", "--frames", "20"]) == 0
+    out = capsys.readouterr().out
+    assert "odometry alone" in out and "refined (iSAM2)" in out and "ATE RMSE" in out
