@@ -116,7 +116,9 @@ def main() -> None:
         "line_isam2_update": _stats(line_update),
         "line_isam2_step": _stats(line_step),
         "point_isam2_update": _stats(point_update),
-        "update_median_ratio_line_over_point": float(np.median(line_update) / np.median(point_update)),
+        "update_median_ratio_line_over_point": float(
+            np.median(line_update) / np.median(point_update)
+        ),
         "line_fps_steps": args.frames / line_total,
         "line_full_relinearisations": int(line_full),
         "line_batch_reorders": int(line_reorder),

@@ -4,6 +4,7 @@ import pytest
 
 from linebackend.cli import main
 from linebackend.datasets.synthetic import ObservationConfig, simulate
+from linebackend.errors import InputError
 from linebackend.segment_log import write_groundtruth, write_segment_log
 
 
@@ -51,7 +52,7 @@ def test_bad_input_is_one_line_error(tmp_path, capsys):
     assert err.count("\n") == 1 and "bad.jsonl:1" in err
     assert not (tmp_path / "m.json").exists()
     assert main(["evaluate", str(bad), "--gt", str(bad)]) == 2
-    with pytest.raises(Exception):
+    with pytest.raises(InputError):
         main(["--debug", "refine", str(bad), "--out", str(tmp_path / "m.json")])
 
 
