@@ -36,15 +36,14 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import gtsam
 import numpy as np
 
+from linebackend.atomic_io import atomic_write_text
 from linebackend.errors import InputError
 
 MAP_FORMAT = "linebackend.map"
@@ -106,29 +105,6 @@ class LineMap:
 
 
 # --------------------------------------------------------------------------- atomic writes
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` atomically.
-
-    The text goes to a temporary file in the same directory, then :func:`os.replace`; a
-    failure leaves any existing file untouched.
-    """
-    target = Path(path)
-    directory = target.parent if str(target.parent) else Path(".")
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, target)
-    except BaseException:
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 # --------------------------------------------------------------------------- pose helpers

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from linebackend.errors import LineBackendError
-from linebackend.map_io import atomic_write_text
+from linebackend.atomic_io import atomic_write_text
 
 #: Repository folder of the stored baselines.
 BASELINE_DIR = Path(__file__).resolve().parent.parent / "regression" / "baselines"
@@ -200,18 +200,18 @@ def run_case(case: RegressionCase) -> CaseResult:
     """Simulate, refine and evaluate one case in this process."""
     from linebackend.datasets.synthetic import ObservationConfig, ObservationMode, simulate
     from linebackend.evaluation import evaluate_map
-    from linebackend.pipeline import refine_log
+    from linebackend.pipeline import Mode, RefineConfig, refine_frames
 
     start = time.perf_counter()
-    if case.noise_free:
-        config = ObservationConfig.noise_free()
+    if case.noise_free:  # exact segments, noisy odometry (so there is something to refine)
+        config = ObservationConfig.noise_free(odometry_sigma=ObservationConfig().odometry_sigma)
     else:
         config = ObservationConfig(pixel_sigma=case.pixel_sigma, outlier_rate=case.outlier_rate)
     if case.observations is ObservationKind.RENDER:
         config = replace(config, mode=ObservationMode.RENDER)
     log = simulate(case.scene, case.trajectory, frames=case.frames, seed=case.seed,
                    config=config, scene_size=case.scene_size)
-    result = refine_log(log.header, log.frames, mode=case.mode)
+    result = refine_frames(log.header, log.frames, RefineConfig(mode=Mode(case.mode)))
     report = evaluate_map(result.line_map, log.groundtruth)
     report_json = report.to_json()
     observed = max(report_json.get("lines_observed", 0), 1)
@@ -219,15 +219,15 @@ def run_case(case: RegressionCase) -> CaseResult:
         "ate_rmse_m": float(report_json["ate_rmse_m"]),
         "line_angle_deg_median": float(report_json["line_angle_deg_median"]),
         "line_dist_m_median": float(report_json["line_dist_m_median"]),
-        "reprojection_rmse_px": float(report_json.get("reprojection_rmse_px", math.nan)),
+        "reprojection_rmse_px": float(result.stats.reprojection_rmse_px),
         "lines_estimated_fraction": float(report_json["lines_estimated"]) / observed,
     }
     series = {
-        "update_seconds": list(result.update_seconds) if hasattr(result, "update_seconds") else [],
-        "iteration_costs": list(getattr(result, "iteration_costs", [])),
+        "update_seconds": list(result.update_seconds),
+        "iteration_costs": list(result.iteration_costs),
         "true_lines": [[list(map(float, p)), list(map(float, q))]
                        for p, q in log.groundtruth.lines.values()],
-        "estimated_lines": [[list(map(float, x)) for x in line.endpoints]
+        "estimated_lines": [[list(map(float, x)) for x in line.endpoints_world]
                             for line in result.line_map.lines],
         "true_xy": [list(map(float, pose.translation()[:2]))
                     for _, pose in sorted(log.groundtruth.poses.items())],

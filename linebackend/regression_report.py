@@ -13,7 +13,7 @@ import math
 import re
 from pathlib import Path
 
-from linebackend.map_io import atomic_write_text
+from linebackend.atomic_io import atomic_write_text
 from linebackend.regression import CaseResult, SuiteOutcome, format_table
 
 _SWEEP = re.compile(r"^(?P<family>.+)_(?P<axis>pixel_sigma|outlier_rate)=(?P<value>[0-9.]+)$")

@@ -59,7 +59,6 @@ import io
 import json
 import math
 import os
-import tempfile
 import warnings
 import zlib
 from collections.abc import Iterable, Iterator
@@ -70,6 +69,7 @@ from typing import IO, Any
 import gtsam
 import numpy as np
 
+from linebackend.atomic_io import atomic_output
 from linebackend.errors import InputError
 from linebackend.types import (
     UNASSOCIATED_TRACK_ID,
@@ -545,26 +545,14 @@ def _dumps(obj: Any) -> str:
 
 def _atomic_write(path: Path, lines: Iterable[str]) -> None:
     """Write text lines to ``path`` atomically (gzip when the name ends in ``.gz``)."""
-    directory = path.parent if str(path.parent) else Path(".")
-    fd, temp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as raw:
-            if path.name.endswith(".gz"):
-                with gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as zipped:
-                    for line in lines:
-                        zipped.write(line.encode("utf-8"))
-            else:
+    with atomic_output(path, binary=True) as raw:
+        if path.name.endswith(".gz"):
+            with gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as zipped:
                 for line in lines:
-                    raw.write(line.encode("utf-8"))
-            raw.flush()
-            os.fsync(raw.fileno())
-        os.replace(temp_name, path)
-    except BaseException:
-        try:
-            os.unlink(temp_name)
-        except FileNotFoundError:
-            pass
-        raise
+                    zipped.write(line.encode("utf-8"))
+        else:
+            for line in lines:
+                raw.write(line.encode("utf-8"))
 
 
 def write_segment_log(

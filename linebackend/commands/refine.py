@@ -17,6 +17,7 @@ from linebackend.errors import InputError
 from linebackend.graph import GraphConfig, RobustKernel
 from linebackend.pipeline import BatchInit, Mode, RefineConfig, refine_log, write_outputs
 from linebackend.progress import ProgressBar
+from linebackend.visualization import add_recording_arguments  # imports no rerun
 
 
 def add_parser(subparsers) -> None:
@@ -53,6 +54,8 @@ def add_parser(subparsers) -> None:
     )
     parser.add_argument("--pixel-sigma", type=float, help="override the header's pixel_sigma")
     parser.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    parser.add_argument("--gt", help="ground truth (JSON): colour the recorded lines by error")
+    add_recording_arguments(parser)
     parser.set_defaults(func=run)
 
 
@@ -71,6 +74,17 @@ def run(args: argparse.Namespace) -> int:
     result = refine_log(args.log, config=config, progress=bar)
     bar.close()
     write_outputs(result, args.out, args.trajectory)
+    if args.rrd or args.spawn:
+        from linebackend.segment_log import SegmentLogReader, read_groundtruth
+        from linebackend.visualization import record_refinement
+
+        with SegmentLogReader(args.log) as reader:
+            header = reader.header
+        groundtruth = read_groundtruth(args.gt) if args.gt else None
+        saved = record_refinement(result, args.rrd, args.spawn, groundtruth=groundtruth,
+                                  header=header)
+        if saved is not None and not args.quiet:
+            print(f"recording saved to {saved}", file=sys.stderr)
     if not args.quiet:
         s = result.stats
         summary = {
