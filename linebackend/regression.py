@@ -196,8 +196,12 @@ class SuiteOutcome:
 
 # -- running one case ------------------------------------------------------------------------------
 
-def run_case(case: RegressionCase) -> CaseResult:
-    """Simulate, refine and evaluate one case in this process."""
+def run_case(case: RegressionCase, rrd_dir: Path | None = None) -> CaseResult:
+    """Simulate, refine and evaluate one case in this process.
+
+    With ``rrd_dir``, the refined map is also saved as the Rerun recording
+    ``<rrd_dir>/<case name>.rrd`` (lines coloured by their error to the truth).
+    """
     from linebackend.datasets.synthetic import ObservationConfig, ObservationMode, simulate
     from linebackend.evaluation import evaluate_map
     from linebackend.pipeline import Mode, RefineConfig, refine_frames
@@ -214,6 +218,12 @@ def run_case(case: RegressionCase) -> CaseResult:
     result = refine_frames(log.header, log.frames, RefineConfig(mode=Mode(case.mode)))
     report = evaluate_map(result.line_map, log.groundtruth)
     report_json = report.to_json()
+    if rrd_dir is not None:
+        from linebackend.visualization import record_refinement
+
+        Path(rrd_dir).mkdir(parents=True, exist_ok=True)
+        record_refinement(result, Path(rrd_dir) / f"{case.name}.rrd",
+                          groundtruth=log.groundtruth, header=log.header)
     observed = max(report_json.get("lines_observed", 0), 1)
     metrics = {
         "ate_rmse_m": float(report_json["ate_rmse_m"]),

@@ -100,3 +100,31 @@ def test_suites_cover_what_the_full_suite_promises():
     assert {c.observations for c in full} == set(regression.ObservationKind)
     assert {c.mode for c in full} == {"isam2", "batch"}
     assert len({c.name for c in full}) == len(full)
+
+
+@pytest.mark.slow
+def test_quick_suite_passes_against_the_stored_baselines(tmp_path):
+    """The real quick suite (simulate → refine → evaluate in worker processes) against the
+    baselines committed in regression/baselines/quick.json."""
+    outcome = regression.run_suite("quick", jobs=2)
+    assert not outcome.failures, [r.error for r in outcome.failures]
+    assert all(c.baseline is not None for c in outcome.comparisons), "baselines missing"
+    assert not outcome.regressions, regression.format_table(outcome)
+
+
+def test_regress_command_writes_report_and_recordings(tmp_path, capsys):
+    """The CLI on a one-case suite: table, report, per-case .rrd, exit 1 without baselines."""
+    from linebackend.cli import main
+
+    regression.SUITES["tiny"] = lambda: [RegressionCase("tiny_room", frames=8)]
+    try:
+        code = main(["regress", "--suite", "tiny", "--report", str(tmp_path / "r"), "--rrd",
+                     "--baseline-dir", str(tmp_path / "b")])
+        assert code == 1  # no baseline yet
+        assert "no baseline" in capsys.readouterr().out
+        assert (tmp_path / "r" / "tiny_room.rrd").stat().st_size > 0
+        assert main(["regress", "--suite", "tiny", "--update-baselines",
+                     "--baseline-dir", str(tmp_path / "b")]) == 0
+        assert main(["regress", "--suite", "tiny", "--baseline-dir", str(tmp_path / "b")]) == 0
+    finally:
+        del regression.SUITES["tiny"]

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 
-from linebackend.regression import BASELINE_DIR, SUITES, run_suite
+from linebackend.errors import LineBackendError
+from linebackend.regression import BASELINE_DIR, SUITES, run_case, run_suite
 
 
 def add_parser(subparsers) -> None:
@@ -19,6 +21,8 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--suite", default="quick", choices=sorted(SUITES))
     parser.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
     parser.add_argument("--report", metavar="DIR", help="write report.md and PNG plots here")
+    parser.add_argument("--rrd", action="store_true",
+                        help="with --report: also save each case's map as DIR/<case>.rrd")
     parser.add_argument("--update-baselines", action="store_true",
                         help="store this run's metrics as the suite's baselines")
     parser.add_argument("--baseline-dir", type=Path, default=BASELINE_DIR,
@@ -32,8 +36,13 @@ def run(args: argparse.Namespace) -> int:
         status = "CRASHED" if result.failed else "done"
         print(f"  {result.case.name}: {status} ({result.seconds:.1f} s)", file=sys.stderr)
 
+    runner = run_case
+    if args.rrd:
+        if not args.report:
+            raise LineBackendError("--rrd needs --report DIR (the recordings go there)")
+        runner = functools.partial(run_case, rrd_dir=Path(args.report))
     outcome = run_suite(args.suite, jobs=args.jobs, update_baselines=args.update_baselines,
-                        baseline_dir=args.baseline_dir, progress=progress)
+                        baseline_dir=args.baseline_dir, runner=runner, progress=progress)
     from linebackend.regression import format_table
 
     print(format_table(outcome))
