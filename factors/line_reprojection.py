@@ -2,8 +2,8 @@
 
 Values and conventions
 ----------------------
-* Pose key: a ``gtsam.Pose3`` **T_world_camera** (``world_T_camera = (R, t)``: a point ``p_c`` in the
-  camera maps to ``R p_c + t`` in the world). GTSAM perturbs on the right,
+* Pose key: a ``gtsam.Pose3`` **T_world_camera** (``world_T_camera = (R, t)``: a point ``p_c``
+  in the camera maps to ``R p_c + t`` in the world). GTSAM perturbs on the right,
   ``T · Exp(ξ)`` with ``ξ = [ω, v]`` (rotation first). Camera frame: x right, y down, z forward.
 * Line keys: the orthonormal representation of the world line (Bartoli & Sturm 2005), a
   ``gtsam.Rot3`` U and a ``gtsam.Rot2`` W, with ``m_w = w1·u1`` and ``d_w = w2·u2``
@@ -91,7 +91,8 @@ def _check_calibration(calibration: gtsam.Cal3_S2) -> tuple[float, float, float,
 def _check_pixel(point_px: Sequence[float], what: str) -> tuple[float, float]:
     arr = np.asarray(point_px, dtype=float).reshape(-1)
     if arr.shape != (2,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"line reprojection factor: {what} must be 2 finite pixels, got {point_px}")
+        raise ValueError(f"line reprojection factor: {what} must be 2 finite pixels, "
+                         f"got {point_px}")
     return float(arr[0]), float(arr[1])
 
 
@@ -312,7 +313,7 @@ class LineReprojectionBatch:
         end_px: Sequence[float],
         noise_model: gtsam.noiseModel.Base,
     ) -> gtsam.CustomFactor:
-        """Make one line reprojection factor on (pose, U, W); see :func:`line_reprojection_factor`."""
+        """Make a line reprojection factor on (pose, U, W); see :func:`line_reprojection_factor`."""
         fx, fy, cx, cy = _check_calibration(calibration)
         start = _check_pixel(start_px, "start_px")
         end = _check_pixel(end_px, "end_px")
@@ -353,7 +354,7 @@ class LineReprojectionBatch:
                                                  pose_slot, line_slot))
 
     def deactivate(self, index: int) -> None:
-        """Skip factor ``index`` (in creation order) in refreshes, e.g. after removing it from iSAM2.
+        """Skip factor ``index`` (creation order) in refreshes, e.g. after removing it from iSAM2.
 
         A deactivated factor that is evaluated anyway is reactivated, so results stay correct.
         """
@@ -439,8 +440,10 @@ class LineReprojectionBatch:
     @staticmethod
     def _store_changed(cache: np.ndarray, present: np.ndarray, slots: list[int],
                        rows: np.ndarray) -> np.ndarray:
-        """Write the ``rows`` read for ``slots`` into the columns of ``cache``; return the mask of
-        changed slots."""
+        """Write the ``rows`` read for ``slots`` into the columns of ``cache``; return the changes.
+
+        ``rows`` holds one row per slot; the returned mask is over all slots of ``cache``.
+        """
         changed = np.zeros_like(present)
         if slots:
             differs = np.any(rows.T != cache[:, slots], axis=0)  # NaN columns always differ

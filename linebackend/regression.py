@@ -27,8 +27,8 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
-from linebackend.errors import LineBackendError
 from linebackend.atomic_io import atomic_write_text
+from linebackend.errors import LineBackendError
 
 #: Repository folder of the stored baselines.
 BASELINE_DIR = Path(__file__).resolve().parent.parent / "regression" / "baselines"
@@ -94,7 +94,7 @@ class RegressionCase:
     scene_size: int | None = None
 
     def to_json(self) -> dict[str, Any]:
-        """The case as JSON (the observation kind by its value)."""
+        """Return the case as JSON (the observation kind by its value)."""
         out = asdict(self)
         out["observations"] = self.observations.value
         return out
@@ -372,7 +372,7 @@ def run_suite(
 
 
 def format_table(outcome: SuiteOutcome) -> str:
-    """A plain-text table: one row per case, each metric with its baseline and a verdict."""
+    """Format a plain-text table: a row per case, each metric with its baseline, a verdict."""
     metrics = list(METRIC_TOLERANCES)
     short = {"ate_rmse_m": "ATE m", "line_angle_deg_median": "angle°", "line_dist_m_median":
              "dist m", "reprojection_rmse_px": "reproj px", "lines_estimated_fraction": "lines %"}

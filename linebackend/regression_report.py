@@ -37,7 +37,7 @@ def _save(fig, path: Path) -> None:
 
 
 def _sweeps(results: list[CaseResult]) -> dict[str, dict[str, list[tuple[float, CaseResult]]]]:
-    """axis → family → [(value, result)] for the sweep cases of a suite."""
+    """Group the sweep cases of a suite: axis → family → [(value, result)]."""
     sweeps: dict[str, dict[str, list[tuple[float, CaseResult]]]] = {}
     for result in results:
         match = _SWEEP.match(result.case.name)
@@ -122,7 +122,8 @@ def write_report(outcome: SuiteOutcome, directory: str | Path) -> Path:
           + (" (updated by this run)" if outcome.baselines_updated else ""), "",
           "```", format_table(outcome), "```", ""]
     if outcome.regressions:
-        md += ["## Regressions", "", "| case | metric | value | baseline |", "| --- | --- | --- | --- |"]
+        md += ["## Regressions", "", "| case | metric | value | baseline |",
+               "| --- | --- | --- | --- |"]
         md += [f"| {c.case} | {c.metric} | {_fmt(c.value)} | {_fmt(c.baseline)} |"
                for c in outcome.regressions]
         md.append("")

@@ -33,7 +33,7 @@ class PinholeCamera:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     def calibration(self) -> gtsam.Cal3_S2:
-        """The same intrinsics as a ``gtsam.Cal3_S2`` (zero skew)."""
+        """Return the same intrinsics as a ``gtsam.Cal3_S2`` (zero skew)."""
         return gtsam.Cal3_S2(self.fx, self.fy, 0.0, self.cx, self.cy)
 
 

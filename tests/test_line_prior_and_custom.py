@@ -46,8 +46,9 @@ def test_line_prior_equals_gtsam_rot_priors_for_diagonal_noise():
     ours = line_prior_factor(U_KEY, W_KEY, U_prior, W_prior,
                              gtsam.noiseModel.Diagonal.Sigmas(sigmas))
     reference = gtsam.NonlinearFactorGraph()
-    reference.add(gtsam.PriorFactorRot3(U_KEY, U_prior, gtsam.noiseModel.Diagonal.Sigmas(sigmas[:3])))
-    reference.add(gtsam.PriorFactorRot2(W_KEY, W_prior, gtsam.noiseModel.Diagonal.Sigmas(sigmas[3:])))
+    diagonal = gtsam.noiseModel.Diagonal.Sigmas
+    reference.add(gtsam.PriorFactorRot3(U_KEY, U_prior, diagonal(sigmas[:3])))
+    reference.add(gtsam.PriorFactorRot2(W_KEY, W_prior, diagonal(sigmas[3:])))
     values = values_of(U, W)
     assert ours.error(values) == pytest.approx(reference.error(values), rel=1e-10)
     H_ours = gtsam.GaussianFactorGraph()

@@ -59,7 +59,7 @@ def random_camera(rng: np.random.Generator) -> tuple[gtsam.Cal3_S2, np.ndarray]:
 
 
 def random_configuration(rng: np.random.Generator):
-    """A camera with non-zero translation, a line in front of it, noisy endpoints (non-zero error)."""
+    """A camera with non-zero translation, a line in front of it, noisy endpoints (error ≠ 0)."""
     calibration, K = random_camera(rng)
     world_T_camera = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, 0.8, 3)), rng.normal(0, 3, 3))
     M = world_T_camera.matrix()
