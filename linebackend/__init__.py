@@ -2,10 +2,10 @@
 
 Layers (an arrow never points back up):
 
-``linebackend.geometry`` / ``linebackend.orthonormal`` (pure numpy)
-  -> ``linebackend.factors`` (GTSAM glue)
-  -> backend modules (graphs, iSAM2 / batch, IO)
-  -> ``linebackend.cli`` and visualisation.
+``linebackend.geometry`` (pure numpy: Plücker lines, the orthonormal maps)
+  -> ``linebackend.factors`` (GTSAM glue: the line reprojection factor, the line prior, keys)
+  -> backend modules (``triangulation``, ``graph``, ``isam``, ``batch``, ``pipeline``, IO)
+  -> ``linebackend.cli`` and ``linebackend.visualization`` (the only importer of ``rerun``).
 
 Conventions used everywhere in the package:
 
