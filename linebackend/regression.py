@@ -6,7 +6,7 @@ runs the cases of a suite in worker processes (one process per case, at most ``j
 time, so a case that crashes, even in C++, is a failure of that case alone, reported with its
 traceback or exit signal) and compares every metric with the stored baseline.
 
-Baselines (``regression/baselines/<suite>.json``) are produced by the code and changed only by
+Baselines (``linebackend/baselines/<suite>.json``) are produced by the code and changed only by
 ``update_baselines=True`` (``linebackend regress --update-baselines``); the change is a diff of
 that file. Each metric has a one-sided tolerance (:data:`METRIC_TOLERANCES`): a regression is a
 result *worse* than ``baseline`` by more than ``relative·|baseline| + absolute``; a better
@@ -30,8 +30,8 @@ from typing import Any
 from linebackend.atomic_io import atomic_write_text
 from linebackend.errors import LineBackendError
 
-#: Repository folder of the stored baselines.
-BASELINE_DIR = Path(__file__).resolve().parent.parent / "regression" / "baselines"
+#: Folder of the stored baselines (package data, ``linebackend/baselines/`` in the repository).
+BASELINE_DIR = Path(__file__).resolve().parent / "baselines"
 
 
 class Direction(Enum):

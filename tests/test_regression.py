@@ -105,7 +105,7 @@ def test_suites_cover_what_the_full_suite_promises():
 @pytest.mark.slow
 def test_quick_suite_passes_against_the_stored_baselines(tmp_path):
     """The real quick suite (simulate → refine → evaluate in worker processes) against the
-    baselines committed in regression/baselines/quick.json."""
+    baselines committed in linebackend/baselines/quick.json."""
     outcome = regression.run_suite("quick", jobs=2)
     assert not outcome.failures, [r.error for r in outcome.failures]
     assert all(c.baseline is not None for c in outcome.comparisons), "baselines missing"
