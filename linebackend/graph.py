@@ -66,8 +66,11 @@ LINE_RESIDUAL_DIM = 2
 
 #: Pixel σ of the gates when a log states σ = 0.
 NOMINAL_PIXEL_SIGMA = 1.0
-#: Smallest pixel σ of the line factors (a log with σ = 0 gets this).
-MIN_PIXEL_SIGMA = 0.05
+#: Smallest pixel σ of the line factors (a log with σ = 0 gets this). With exact segments and
+#: noisy odometry the optimum departs from the truth by ∝ σ² (the odometry pulls against the
+#: lines): measured on the room scene (30 frames), Sim(3)-ATE 1.3e-4 m at 0.05 px, 5e-8 m at
+#: 1e-3 px.
+MIN_PIXEL_SIGMA = 1e-3
 
 #: χ² quantiles with 2 degrees of freedom, for the outlier gate.
 CHI2_2DOF = {0.95: 5.991, 0.99: 9.210, 0.995: 10.597, 0.999: 13.816}
@@ -116,6 +119,11 @@ class GraphConfig:
     default_pose_sigma: tuple[float, ...] = (0.05, 0.05, 0.05, 0.2, 0.2, 0.2)
     line_prior_sigma: float | None = None
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
+    exact_triangulation: TriangulationConfig = field(
+        default_factory=lambda: TriangulationConfig(
+            max_direction_sigma_deg=10.0, max_position_sigma_ratio=0.3
+        )
+    )
     max_triangulation_views: int = 25
     retry_growth: float = 0.3
 
@@ -250,13 +258,18 @@ class GraphBuilder:
         self.pixel_sigma = max(sigma, MIN_PIXEL_SIGMA)
         self.gate_sigma = max(sigma, NOMINAL_PIXEL_SIGMA) if sigma == 0.0 else sigma
         base = gtsam.noiseModel.Isotropic.Sigma(LINE_RESIDUAL_DIM, self.pixel_sigma)
+        # The kernel threshold is in units of the gate σ (pixels: k·gate σ), so that a σ = 0 log
+        # weighted with the tiny MIN_PIXEL_SIGMA is still quadratic for residuals of a few
+        # pixels (a kernel at k·1e-3 px would put every residual of the unconverged estimate in
+        # the linear regime: slow, IRLS-like convergence).
+        threshold = config.robust_threshold * self.gate_sigma / self.pixel_sigma
         if config.robust_kernel is RobustKernel.HUBER:
             self.line_noise = gtsam.noiseModel.Robust.Create(
-                gtsam.noiseModel.mEstimator.Huber.Create(config.robust_threshold), base
+                gtsam.noiseModel.mEstimator.Huber.Create(threshold), base
             )
         elif config.robust_kernel is RobustKernel.CAUCHY:
             self.line_noise = gtsam.noiseModel.Robust.Create(
-                gtsam.noiseModel.mEstimator.Cauchy.Create(config.robust_threshold), base
+                gtsam.noiseModel.mEstimator.Cauchy.Create(threshold), base
             )
         else:
             self.line_noise = base
@@ -267,8 +280,11 @@ class GraphBuilder:
             _sigmas(header.pose_sigma, config.default_pose_sigma)
         )
         self.gauge_noise = gtsam.noiseModel.Isotropic.Sigma(POSE_DOF, config.gauge_sigma)
+        # A σ = 0 log (exact segments) uses the looser `exact_triangulation` gates at the
+        # nominal 1 px: the initial line error then comes from the pose estimate only.
         self._triangulation = dataclasses.replace(
-            config.triangulation, pixel_sigma=self.gate_sigma
+            config.exact_triangulation if sigma == 0.0 else config.triangulation,
+            pixel_sigma=self.gate_sigma,
         )
         self.records: list[FactorRecord] = []
         self.tracks: dict[int, Track] = {}

@@ -32,6 +32,7 @@ variables whose update exceeds ``relinearize_threshold``.
 
 from __future__ import annotations
 
+import enum
 import re
 import time
 import warnings
@@ -47,11 +48,23 @@ from linebackend.types import Frame
 #: Fraction of the variables above which iSAM2 relinearises everything (GTSAM's rule).
 FULL_RELINEARISATION_FRACTION = 0.65
 
+#: The online gate (during the run, on a not yet converged estimate) removes only residuals
+#: this many times the final gate's χ² (default 1: the same threshold; 4× and 16× measured,
+#: see docs/backend.md).
+ONLINE_GATE_FACTOR = 1.0
+
 _SYMBOL = re.compile(r"Symbol:\s*([A-Za-z])(\d+)")
 
 
 class BackendWarning(UserWarning):
     """A recovered problem of the backend (e.g. a landmark dropped after an exception)."""
+
+
+class Factorization(enum.Enum):
+    """Linear solver of iSAM2 (``gtsam.ISAM2Params.setFactorization``)."""
+
+    CHOLESKY = "CHOLESKY"
+    QR = "QR"
 
 
 @dataclass(frozen=True)
@@ -61,10 +74,18 @@ class IsamConfig:
     relinearize_threshold: float = 0.1
     relinearize_skip: int = 10
     outlier_chi2: float = CHI2_2DOF[0.999]
+    online_outlier_chi2: float = ONLINE_GATE_FACTOR * CHI2_2DOF[0.999]
     readmit_chi2: float = CHI2_2DOF[0.99]
     full_gate_every: int = 10
-    final_relinearizations: int = 2
+    final_relinearizations: int = 30
+    final_relative_tol: float = 1e-5
+    final_gauss_newton_steps: int = 3
+    final_diagonal_damping: bool = True
+    final_gate_rounds: int = 2
     outlier_gate: bool = True
+    #: ``None``: QR for a log weighted with the tiny σ floor (σ = 0: Cholesky measured to
+    #: report indeterminant systems on the stiff normal equations), else Cholesky (faster).
+    factorization: Factorization | None = None
 
 
 @dataclass(frozen=True)
@@ -83,14 +104,31 @@ class UpdateStats:
     full_relinearisation: bool
 
 
-def isam2_params(config: IsamConfig) -> gtsam.ISAM2Params:
-    """``gtsam.ISAM2Params`` of a config (Gauss–Newton, Cholesky)."""
+def isam2_params(config: IsamConfig, stiff: bool = False) -> gtsam.ISAM2Params:
+    """``gtsam.ISAM2Params`` of a config (Gauss–Newton; Cholesky, or QR when ``stiff``)."""
+    factorization = config.factorization
+    if factorization is None:
+        factorization = Factorization.QR if stiff else Factorization.CHOLESKY
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(config.relinearize_threshold)
     params.relinearizeSkip = config.relinearize_skip
-    params.setFactorization("CHOLESKY")
+    params.setFactorization(factorization.value)
     params.findUnusedFactorSlots = False
     return params
+
+
+_DEBUG_COSTS: list | None = None
+
+
+def _insert_like(values: gtsam.Values, key: int, source: gtsam.Values) -> None:
+    """Copy the value of ``key`` (a pose, U or W by its symbol) from ``source``."""
+    symbol = gtsam.Symbol(key).chr()
+    if symbol == ord("x"):
+        values.insert(key, source.atPose3(key))
+    elif symbol == ord("u"):
+        values.insert(key, source.atRot3(key))
+    else:
+        values.insert(key, source.atRot2(key))
 
 
 def _is_indeterminant(exc: BaseException) -> bool:
@@ -104,7 +142,8 @@ class IsamRunner:
     def __init__(self, builder: GraphBuilder, config: IsamConfig = IsamConfig()) -> None:  # noqa: B008
         self.builder = builder
         self.config = config
-        self.isam = gtsam.ISAM2(isam2_params(config))
+        self._stiff = builder.pixel_sigma < builder.gate_sigma
+        self.isam = gtsam.ISAM2(isam2_params(config, self._stiff))
         self.estimate = gtsam.Values()
         self.updates: list[UpdateStats] = []
         self.outliers_removed = 0
@@ -114,6 +153,8 @@ class IsamRunner:
         self.warnings: list[str] = []
         self._pending_removals: list[int] = []
         self._frames_done = 0
+        #: Gauss–Newton steps (full relinearisations) run by :meth:`finish`.
+        self.final_iterations = 0
 
     # -- the per-frame step ------------------------------------------------------------------------
 
@@ -133,7 +174,11 @@ class IsamRunner:
         self._frames_done += 1
         if self.config.outlier_gate:
             full = self._frames_done % self.config.full_gate_every == 0
-            self._gate(None if full else increment.records, readmit=full)
+            self._gate(
+                None if full else increment.records,
+                readmit=full,
+                threshold=self.config.online_outlier_chi2,
+            )
         variables = self.estimate.size()
         relinearized = result.getVariablesRelinearized() if result is not None else variables
         reeliminated = result.getVariablesReeliminated() if result is not None else variables
@@ -155,30 +200,94 @@ class IsamRunner:
         return stats
 
     def finish(self) -> None:
-        """Run a final full gate, apply the removals and polish by full relinearisations."""
-        if self.config.outlier_gate:
-            self._gate(None, readmit=True)
-            if self.builder._readmit:  # add the readmitted factors
-                records = []
-                for line_id, obs in self.builder._readmit:
-                    track = self.builder.tracks[line_id]
-                    if track.initialised and not track.dropped:
-                        records.append(self.builder._line_record(track, obs))
-                self.builder._readmit.clear()
-                graph = gtsam.NonlinearFactorGraph()
-                for index in records:
-                    graph.add(self.builder.records[index].factor)
-                self._update(graph, gtsam.Values(), records, self._pending_removals, [])
-                self._pending_removals = []
-        if self._pending_removals:
-            self._update(
-                gtsam.NonlinearFactorGraph(), gtsam.Values(), [], self._pending_removals, []
-            )
-            self._pending_removals = []
+        """Converge, gate strictly, re-converge (see the module docstring).
+
+        Each round: Gauss–Newton on the whole graph (fresh ISAM2 at the estimate) until the
+        largest tangent step is below ``final_step_tol`` or the cost stops decreasing, at most
+        ``final_relinearizations`` times; then the strict gate (``outlier_chi2``) with
+        readmission, on the converged estimate; stop when the gate changes nothing or after
+        ``final_gate_rounds`` gates.
+        """
+        self._readmit_queued()
+        self._pending_removals = []  # the rebuilds hold exactly the active factors
         self.estimate = self.isam.calculateEstimate()
-        for _ in range(self.config.final_relinearizations):
-            self._rebuild(self.estimate)
+        for round_index in range(self.config.final_gate_rounds + 1):
+            self._converge()
+            if not self.config.outlier_gate or round_index == self.config.final_gate_rounds:
+                break
+            removed, readmitted = self.outliers_removed, self.readmitted
+            self._gate(None, readmit=True, threshold=self.config.outlier_chi2)
+            self._readmit_queued()
+            self._pending_removals = []
+            if self.outliers_removed == removed and self.readmitted == readmitted:
+                break
+
+    def _readmit_queued(self) -> None:
+        """Turn the queued readmissions into active factor records (picked up by a rebuild)."""
+        for line_id, obs in self.builder._readmit:
+            track = self.builder.tracks[line_id]
+            if track.initialised and not track.dropped:
+                self.builder._line_record(track, obs)
+        self.builder._readmit.clear()
+
+    def _converge(self) -> None:
+        """Levenberg–Marquardt on the whole active graph from the estimate, then a fresh ISAM2.
+
+        iSAM2's own relinearisation (threshold, skip) leaves the estimate short of the optimum,
+        and undamped Gauss–Newton steps on the whole graph can overshoot on weakly constrained
+        lines (measured: steps of 22 rad, cost up 10×); LM is damped. It stops at a relative
+        cost decrease below ``final_relative_tol`` or after ``final_relinearizations``
+        iterations; the ISAM2 is then rebuilt at the optimum so later updates continue there.
+        """
+        graph = self._active_graph()
+        values = gtsam.Values()
+        for key in graph.keyVector():
+            _insert_like(values, key, self.estimate)
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.config.final_relinearizations)
+        params.setRelativeErrorTol(self.config.final_relative_tol)
+        params.setAbsoluteErrorTol(0.0)
+        params.setDiagonalDamping(self.config.final_diagonal_damping)
+        if _DEBUG_COSTS is not None:
+            params.iterationHook = lambda i, before, after: _DEBUG_COSTS.append((i, before, after))
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        try:
+            optimum = optimizer.optimize()
+        except RuntimeError as exc:
+            if not _is_indeterminant(exc):
+                raise
+            self._recover(exc, gtsam.Values(), [])
             self.estimate = self.isam.calculateEstimate()
+            return
+        self.final_iterations += optimizer.iterations()
+        # Polish by undamped Gauss–Newton steps (a fresh ISAM2 at the estimate): near the
+        # optimum they converge quadratically, also along directions where LM's damping crawls
+        # (measured: the scale of the map, fixed by the odometry alone). A step that raises the
+        # cost is not taken.
+        self.estimate = optimum
+        cost = float(graph.error(optimum))
+        for _ in range(self.config.final_gauss_newton_steps):
+            self._rebuild_recovering(self.estimate)
+            candidate = self.isam.calculateEstimate()
+            new_cost = float(self._active_graph().error(candidate))
+            if not new_cost <= cost:
+                break
+            improvement = cost - new_cost
+            self.estimate, cost = candidate, new_cost
+            self.final_iterations += 1
+            if improvement <= self.config.final_relative_tol * cost:
+                break
+        self._rebuild_recovering(self.estimate)
+
+    def _rebuild_recovering(self, estimate: gtsam.Values) -> gtsam.NonlinearFactorGraph:
+        try:
+            return self._rebuild(estimate)
+        except RuntimeError as exc:
+            if not _is_indeterminant(exc):
+                raise
+            self.estimate = estimate
+            self._recover(exc, gtsam.Values(), [])
+            return self._active_graph()
 
     # -- update with recovery ----------------------------------------------------------------------
 
@@ -198,8 +307,14 @@ class IsamRunner:
         self._assign(records, result)
         return result
 
-    def _rebuild(self, estimate: gtsam.Values) -> None:
-        """Fresh ISAM2 holding every active factor, linearised at ``estimate``."""
+    def _active_graph(self) -> gtsam.NonlinearFactorGraph:
+        graph = gtsam.NonlinearFactorGraph()
+        for index in self.builder.active_records():
+            graph.add(self.builder.records[index].factor)
+        return graph
+
+    def _rebuild(self, estimate: gtsam.Values) -> gtsam.NonlinearFactorGraph:
+        """Fresh ISAM2 of every active factor, linearised at ``estimate``; returns the graph."""
         active = self.builder.active_records()
         graph = gtsam.NonlinearFactorGraph()
         for index in active:
@@ -215,9 +330,10 @@ class IsamRunner:
                 if gtsam.Symbol(key).chr() == ord("u")
                 else estimate.atRot2(key),
             )
-        self.isam = gtsam.ISAM2(isam2_params(self.config))
+        self.isam = gtsam.ISAM2(isam2_params(self.config, self._stiff))
         result = self.isam.update(graph, values)
         self._assign(active, result)
+        return graph
 
     def _recover(self, exc: RuntimeError, new_values: gtsam.Values, new_landmarks) -> None:
         """Drop the landmark the exception names (or the new ones) and rebuild the ISAM2."""
@@ -268,8 +384,8 @@ class IsamRunner:
 
     # -- outlier gate ---------------------------------------------------------------
 
-    def _gate(self, records: list[int] | None, readmit: bool) -> None:
-        """χ² gate over the line factors in ``records`` (all when ``None``)."""
+    def _gate(self, records: list[int] | None, readmit: bool, threshold: float) -> None:
+        """χ² gate (remove above ``threshold``) over the line factors in ``records`` (all: None)."""
         builder = self.builder
         if records is None:
             candidates = [
@@ -288,7 +404,7 @@ class IsamRunner:
             chi2 = builder.whitened_chi2([(j, o) for j, o, _ in candidates], self.estimate)
             touched = set()
             for (line_id, obs, index), value in zip(candidates, chi2, strict=True):
-                if value > self.config.outlier_chi2:
+                if value > threshold:
                     record = builder.records[index]
                     builder.deactivate(index)
                     builder.tracks[line_id].states[obs] = ObservationState.REMOVED
