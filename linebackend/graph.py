@@ -517,6 +517,10 @@ class GraphBuilder:
 
     def whitened_chi2(self, pairs: list[tuple[int, int]], estimate: gtsam.Values) -> np.ndarray:
         """``|e|²/σ²`` (σ = the gate σ) of observations ``(line_id, obs)`` at ``estimate``."""
+        return self.squared_errors_px(pairs, estimate) / self.gate_sigma**2
+
+    def squared_errors_px(self, pairs: list[tuple[int, int]], estimate: gtsam.Values) -> np.ndarray:
+        """``|e|²`` in px² (both endpoints) of observations ``(line_id, obs)`` at ``estimate``."""
         if not pairs:
             return np.zeros(0)
         n = len(pairs)
@@ -553,7 +557,7 @@ class GraphBuilder:
             segments,
             with_jacobians=False,
         )
-        return np.einsum("ni,ni->n", e, e) / self.gate_sigma**2
+        return np.einsum("ni,ni->n", e, e)
 
     def add_pose_regulariser(self, frame: int, world_T_camera: gtsam.Pose3) -> int:
         """Add a weak prior (the pose-prior σ) on a pose; used to recover from a singular update."""

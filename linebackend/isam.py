@@ -117,9 +117,6 @@ def isam2_params(config: IsamConfig, stiff: bool = False) -> gtsam.ISAM2Params:
     return params
 
 
-_DEBUG_COSTS: list | None = None
-
-
 def _insert_like(values: gtsam.Values, key: int, source: gtsam.Values) -> None:
     """Copy the value of ``key`` (a pose, U or W by its symbol) from ``source``."""
     symbol = gtsam.Symbol(key).chr()
@@ -248,8 +245,6 @@ class IsamRunner:
         params.setRelativeErrorTol(self.config.final_relative_tol)
         params.setAbsoluteErrorTol(0.0)
         params.setDiagonalDamping(self.config.final_diagonal_damping)
-        if _DEBUG_COSTS is not None:
-            params.iterationHook = lambda i, before, after: _DEBUG_COSTS.append((i, before, after))
         optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
         try:
             optimum = optimizer.optimize()

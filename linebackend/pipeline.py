@@ -217,9 +217,8 @@ def _reprojection_rmse(builder: GraphBuilder, estimate: gtsam.Values, initial_li
             values.insert(line_u_key(j), U)
             values.insert(line_w_key(j), W)
         estimate = values
-    chi2 = builder.whitened_chi2(pairs, estimate)
-    # chi2 = |e|²/σ² over 2 endpoints: per-endpoint RMSE in pixels
-    return float(np.sqrt(np.mean(chi2) / 2.0) * builder.gate_sigma)
+    # |e|² over the 2 endpoints of each observation: per-endpoint RMSE in pixels
+    return float(np.sqrt(np.mean(builder.squared_errors_px(pairs, estimate)) / 2.0))
 
 
 def refine_frames(

@@ -275,7 +275,7 @@ def snapshot_from_values(builder: GraphBuilder, values: gtsam.Values) -> MapSnap
         sigmas.append(sigma if math.isfinite(sigma) else math.nan)
     rmse = math.nan
     if pairs:
-        squared = builder.whitened_chi2(pairs, values) * builder.pixel_sigma**2
+        squared = builder.squared_errors_px(pairs, values)
         rmse = float(np.sqrt(np.sum(squared) / (2 * len(pairs))))
     landmarks = (
         LandmarkSnapshot(

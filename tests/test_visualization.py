@@ -531,3 +531,19 @@ def test_backend_runs_without_importing_rerun():
     env = dict(os.environ)
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr
+
+
+def test_exact_log_rmse_is_in_pixels_and_equals_the_pipeline(tmp_path):
+    """A log stating σ = 0 is weighted with a tiny σ and gated with a nominal one: the plotted
+    RMSE must still be pixels (it once mixed the two σ and was off by a factor of 10⁶)."""
+    log = simulate("room", frames=12, seed=2,
+                   config=ObservationConfig.noise_free(odometry_sigma=(1e-3,) * 6))
+    assert log.header.pixel_sigma == 0.0
+    path = tmp_path / "exact.rrd"
+    with viz.RerunRecorder(path) as recorder:
+        viz.replay_isam(log.header, log.frames, recorder, log.groundtruth)
+    rmse = Recording(path).series("plots/reprojection_rmse_px", "Scalars:scalars", "frame")
+    final = rmse[max(rmse)][0]
+    refined = refine_frames(log.header, log.frames, RefineConfig(mode=Mode.ISAM2))
+    assert final == pytest.approx(refined.stats.reprojection_rmse_px, rel=1e-6, abs=1e-9)
+    assert final < 1e-3  # exact segments: the converged residual is tiny in pixels
