@@ -3,9 +3,10 @@ graph topology built from GTSAM's C++ GenericProjectionFactorCal3_S2 (points), a
 
 Usage: python scripts/bench_backend.py [--scene room] [--frames 150] [--seed 0] [--json]
 
-The point graph mirrors the line run step by step: the same odometry/prior factors, one point
-factor per line factor (same frame, same landmark id, same step), a landmark inserted in the
-same step as its line, the same ISAM2 parameters. Measured per step: the time of
+The point graph mirrors the line run update by update: the same odometry/prior factors, one
+point factor per line factor (same frame, same landmark id, same update), a landmark inserted in
+the same update as its line, the same removals (outlier gate) in the same updates, the same
+ISAM2 parameters. Measured per step: the time of
 ``ISAM2.update`` and, for the line pipeline, of the whole step (graph building, triangulation,
 outlier gate). Full relinearisations are read from ``ISAM2Result``.
 """
@@ -44,19 +45,23 @@ def main() -> None:
                    config=ObservationConfig(outlier_rate=0.05))
     visible = float(np.mean([np.count_nonzero(f.track_ids >= 0) for f in log.frames]))
 
-    # -- line pipeline, recording each step's new records
+    # -- line pipeline, recording every ISAM2 update: its new records and the records it removes
     config = IsamConfig()
     builder = GraphBuilder(log.header)
     runner = IsamRunner(builder, config)
-    steps = []
-    original = builder.add_frame
+    updates = []  # (new record indices, removed record indices, new value keys)
+    slot_to_record: dict[int, int] = {}
+    original_update = runner._update
 
-    def recording(frame, estimate=None):
-        increment = original(frame, estimate)
-        steps.append((frame.frame, list(increment.records)))
-        return increment
+    def recording(graph, values, records, removals, new_landmarks):
+        removed = [slot_to_record[s] for s in removals if s in slot_to_record]
+        result = original_update(graph, values, records, removals, new_landmarks)
+        for index in records:
+            slot_to_record[builder.records[index].graph_index] = index
+        updates.append((list(records), removed, list(values.keys())))
+        return result
 
-    builder.add_frame = recording
+    runner._update = recording
     t0 = time.perf_counter()
     for frame in log.frames:
         runner.step(frame)
@@ -66,7 +71,8 @@ def main() -> None:
     line_full = sum(u.full_relinearisation for u in runner.updates)
     line_reorder = sum(u.batch_reorder for u in runner.updates)
 
-    # -- point pipeline with the same topology
+    # -- point pipeline with the same topology: one point factor per line factor (same frame,
+    # same landmark), the same other factors, the same removals, in the same updates
     rng = np.random.default_rng(1)
     gt = log.groundtruth
     calibration = log.header.camera.calibration()
@@ -74,9 +80,10 @@ def main() -> None:
                                            gtsam.noiseModel.Isotropic.Sigma(2, 1.0))
     isam = gtsam.ISAM2(isam2_params(config))
     inserted: set[int] = set()
+    point_slot: dict[int, int] = {}
     point_update = []
-    point_full = point_reorder = 0
-    for frame, records in steps:
+    point_full = point_reorder = point_relinearized = 0
+    for records, removed, value_keys in updates:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         for index in records:
@@ -93,16 +100,22 @@ def main() -> None:
                     uv = np.array([0.0, 0.0])
                 graph.add(gtsam.GenericProjectionFactorCal3_S2(
                     uv, noise, pose_key(record.frame), point_key, calibration))
-                if j not in inserted and not values.exists(point_key):
+                if j not in inserted:
                     values.insert(point_key, mid + rng.normal(scale=0.05, size=3))
                     inserted.add(j)
             elif record.kind is not FactorKind.LINE_PRIOR:
                 graph.add(record.factor)
-        values.insert(pose_key(frame), builder.initial_poses[frame])
+        for key in value_keys:
+            if gtsam.Symbol(key).chr() == ord("x"):
+                values.insert(key, runner.estimate.atPose3(key))
+        removals = [point_slot[r] for r in removed if r in point_slot]
         t1 = time.perf_counter()
-        result = isam.update(graph, values)
+        result = isam.update(graph, values, removals)
         point_update.append(time.perf_counter() - t1)
+        for index, slot in zip(records, result.getNewFactorsIndices()):
+            point_slot[index] = int(slot)
         n = isam.getLinearizationPoint().size()
+        point_relinearized += result.getVariablesRelinearized()
         point_full += result.getVariablesRelinearized() >= FULL_RELINEARISATION_FRACTION * n
         point_reorder += bool(result.getBatchReorderTriggered())
 
@@ -123,6 +136,9 @@ def main() -> None:
         "line_full_relinearisations": int(line_full),
         "line_batch_reorders": int(line_reorder),
         "point_full_relinearisations": int(point_full),
+        "line_variables_relinearised_total": int(sum(u.relinearized for u in runner.updates)),
+        "point_variables_relinearised_total": int(point_relinearized),
+        "line_factors_removed_total": int(sum(u.removed_factors for u in runner.updates)),
         "point_batch_reorders": int(point_reorder),
         "batch_total_s (iSAM2 + LM)": batch_total,
         "batch_lm_s": batch.line_map.stats["stage_seconds"].get("batch_s"),
