@@ -17,6 +17,7 @@ marginal covariances come from ``gtsam.Marginals`` at the optimum: 6×6 per pose
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import gtsam
@@ -83,19 +84,33 @@ def _restrict(values: gtsam.Values, keys) -> gtsam.Values:
     return out
 
 
-def _optimise(graph, initial, config, costs):
+def _optimise(graph, initial, config, costs, on_iteration=None):
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(config.max_iterations)
     params.setRelativeErrorTol(config.relative_error_tol)
     params.setAbsoluteErrorTol(config.absolute_error_tol)
+    if on_iteration is None:
+        def hook(iteration, error_before, error_after):
+            costs.append(float(error_after))
 
-    def hook(iteration, error_before, error_after):
-        costs.append(float(error_after))
-
-    params.iterationHook = hook
+        params.iterationHook = hook
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+        estimate = optimizer.optimize()
+        return estimate, optimizer.iterations()
+    # Step by step, to hand every iterate to the caller; the same stopping rule as optimize().
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
-    estimate = optimizer.optimize()
-    return estimate, optimizer.iterations()
+    previous = optimizer.error()
+    for _ in range(config.max_iterations):
+        optimizer.iterate()
+        current = optimizer.error()
+        costs.append(float(current))
+        on_iteration(optimizer.values())
+        decrease = previous - current
+        if (decrease < config.absolute_error_tol
+                or decrease < config.relative_error_tol * previous or current <= 0.0):
+            break
+        previous = current
+    return optimizer.values(), optimizer.iterations()
 
 
 def _gate(
@@ -139,8 +154,13 @@ def run_batch(
     builder: GraphBuilder,
     initial: gtsam.Values,
     config: BatchConfig = BatchConfig(),  # noqa: B008 - frozen dataclass
+    on_iteration: Callable[[gtsam.Values], None] | None = None,
 ) -> BatchResult:
-    """Optimise the builder's active graph from ``initial`` (see the module docstring)."""
+    """Optimise the builder's active graph from ``initial`` (see the module docstring).
+
+    ``on_iteration(values)``, when given, is called with the estimate after every
+    Levenberg–Marquardt iteration of every outlier round (for recordings).
+    """
     start = time.perf_counter()
     costs: list[float] = []
     estimate = initial
@@ -159,7 +179,7 @@ def run_batch(
         if initial_error is None:
             initial_error = float(graph.error(values))
             costs.append(initial_error)
-        estimate, its = _optimise(graph, values, config, costs)
+        estimate, its = _optimise(graph, values, config, costs, on_iteration)
         iterations += its
         if round_index == config.outlier_rounds:
             break

@@ -77,6 +77,8 @@ class RefineConfig:
     batch: BatchConfig = field(default_factory=BatchConfig)
     batch_init: BatchInit = BatchInit.ISAM2
     covariances: bool = False
+    #: batch mode: keep the map after every LM iteration (``RefineResult.iteration_maps``)
+    record_iterations: bool = False
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,7 @@ class RefineResult:
     stats: RefineStats
     update_seconds: tuple[float, ...] = ()
     iteration_costs: tuple[float, ...] = ()
+    iteration_maps: tuple[LineMap, ...] = ()
 
     @property
     def trajectory(self) -> tuple[MapPose, ...]:
@@ -241,6 +244,7 @@ def refine_frames(
     costs: list[float] = []
     warnings_list: list[str] = []
     lm_iterations = 0
+    iteration_maps: list[LineMap] = []
     outliers = readmitted = dropped = 0
     pose_cov: dict[int, np.ndarray] = {}
     line_cov: dict[int, np.ndarray] = {}
@@ -275,7 +279,15 @@ def refine_frames(
 
     if mode is Mode.BATCH:
         batch_config = dataclasses.replace(config.batch, covariances=config.covariances)
-        result = run_batch(builder, estimate, batch_config)
+        if config.record_iterations:
+            # the map at the start, then after every LM iteration
+            iteration_maps.append(_line_map(builder, estimate, {}, {}, {}, False))
+
+            def on_iteration(values: gtsam.Values) -> None:
+                iteration_maps.append(_line_map(builder, values, {}, {}, {}, False))
+        else:
+            on_iteration = None
+        result = run_batch(builder, estimate, batch_config, on_iteration)
         estimate = result.estimate
         costs = result.iteration_costs
         lm_iterations = result.iterations
@@ -342,6 +354,7 @@ def refine_frames(
         stats=stats,
         update_seconds=tuple(update_seconds),
         iteration_costs=tuple(costs),
+        iteration_maps=tuple(iteration_maps),
     )
 
 

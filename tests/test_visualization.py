@@ -547,3 +547,31 @@ def test_exact_log_rmse_is_in_pixels_and_equals_the_pipeline(tmp_path):
     refined = refine_frames(log.header, log.frames, RefineConfig(mode=Mode.ISAM2))
     assert final == pytest.approx(refined.stats.reprojection_rmse_px, rel=1e-6, abs=1e-9)
     assert final < 1e-3  # exact segments: the converged residual is tiny in pixels
+
+
+def test_refine_batch_records_every_lm_iteration(noisy_log, tmp_path):
+    """``refine --mode batch --rrd``: the map after each LM iteration on ``iteration``; the
+    lines logged at each iteration equal the pipeline's map of that iterate, the last the map."""
+    from linebackend.cli import main
+    from linebackend.segment_log import write_segment_log
+
+    log_path = tmp_path / "log.jsonl"
+    write_segment_log(log_path, noisy_log.header, noisy_log.frames)
+    path = tmp_path / "batch.rrd"
+    assert main(["refine", str(log_path), "--out", str(tmp_path / "map.json"), "--mode", "batch",
+                 "--rrd", str(path), "--quiet"]) == 0
+    refined = refine_frames(noisy_log.header, noisy_log.frames,
+                            RefineConfig(mode=Mode.BATCH, record_iterations=True))
+    assert len(refined.iteration_maps) == refined.stats.lm_iterations + 1 >= 2
+    rec = Recording(path)
+    logged = rec.series(viz.LINES_ESTIMATE, "LineStrips3D:labels", "iteration")
+    assert sorted(logged) == list(range(len(refined.iteration_maps)))
+    for iteration in (0, len(refined.iteration_maps) // 2):
+        strips = labelled_strips(rec, viz.LINES_ESTIMATE, "iteration", iteration)
+        expected = {l.id: l.endpoints_world for l in refined.iteration_maps[iteration].lines}
+        assert set(strips) == set(expected)
+        for j, strip in strips.items():
+            np.testing.assert_allclose(strip, expected[j], atol=1e-4)
+    final = labelled_strips(rec, viz.LINES_ESTIMATE, "iteration", max(logged))
+    for line in refined.line_map.lines:
+        np.testing.assert_allclose(final[line.id], line.endpoints_world, atol=1e-4)

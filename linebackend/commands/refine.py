@@ -69,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
         batch=dataclasses.replace(BatchConfig(), fix_poses=args.fix_poses),
         batch_init=BatchInit(args.batch_init),
         covariances=args.covariances,
+        record_iterations=bool(args.rrd or args.spawn) and args.mode == Mode.BATCH.value,
     )
     bar = ProgressBar(0, "refine", enabled=None if not args.quiet else False)
     result = refine_log(args.log, config=config, progress=bar)
@@ -81,8 +82,9 @@ def run(args: argparse.Namespace) -> int:
         with SegmentLogReader(args.log) as reader:
             header = reader.header
         groundtruth = read_groundtruth(args.gt) if args.gt else None
+        # batch: the maps after each LM iteration go on the `iteration` timeline first
         saved = record_refinement(result, args.rrd, args.spawn, groundtruth=groundtruth,
-                                  header=header)
+                                  header=header, iterations=result.iteration_maps[:-1] or None)
         if saved is not None and not args.quiet:
             print(f"recording saved to {saved}", file=sys.stderr)
     if not args.quiet:
