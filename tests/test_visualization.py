@@ -568,7 +568,8 @@ def test_refine_batch_records_every_lm_iteration(noisy_log, tmp_path):
     assert sorted(logged) == list(range(len(refined.iteration_maps)))
     for iteration in (0, len(refined.iteration_maps) // 2):
         strips = labelled_strips(rec, viz.LINES_ESTIMATE, "iteration", iteration)
-        expected = {l.id: l.endpoints_world for l in refined.iteration_maps[iteration].lines}
+        expected = {line.id: line.endpoints_world
+                    for line in refined.iteration_maps[iteration].lines}
         assert set(strips) == set(expected)
         for j, strip in strips.items():
             np.testing.assert_allclose(strip, expected[j], atol=1e-4)
