@@ -49,6 +49,7 @@ import numpy as np
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.factors.line_prior import line_prior_factor
 from linebackend.factors.line_reprojection import LineReprojectionBatch
+from linebackend.geometry import orthonormal_from_plucker, plucker_from_orthonormal
 from linebackend.triangulation import (
     TriangulationConfig,
     TriangulationStatus,
@@ -186,30 +187,20 @@ class GraphIncrement:
 
 
 def orthonormal_from_line(d: np.ndarray, m: np.ndarray) -> tuple[gtsam.Rot3, gtsam.Rot2]:
-    """(U, W) of the Plücker line (d, m = p × d); a line through the origin gets any u1 ⊥ d."""
-    d = np.asarray(d, dtype=float)
-    m = np.asarray(m, dtype=float)
-    d_norm, m_norm = float(np.linalg.norm(d)), float(np.linalg.norm(m))
-    u2 = d / d_norm
-    if m_norm > 1e-12 * d_norm:
-        u1 = m / m_norm
-    else:  # through the origin: pick a unit vector perpendicular to d
-        helper = np.eye(3)[int(np.argmin(np.abs(u2)))]
-        u1 = np.cross(u2, helper)
-        u1 /= np.linalg.norm(u1)
-    u3 = np.cross(u1, u2)
-    scale = math.hypot(m_norm, d_norm)
-    return gtsam.Rot3(np.column_stack([u1, u2, u3])), gtsam.Rot2.fromCosSin(
-        m_norm / scale, d_norm / scale
-    )
+    """(U, W) of the Plücker line (d, m = p × d); a line through the origin gets any u1 ⊥ d.
+
+    :func:`linebackend.geometry.orthonormal_from_plucker` with the Klein residual of a
+    triangulated line projected out (``u1`` from the part of ``m`` orthogonal to ``d``).
+    """
+    U, w = orthonormal_from_plucker(d, m, klein_tol=math.inf)
+    return gtsam.Rot3(U), gtsam.Rot2.fromCosSin(float(w[0]), float(w[1]))
 
 
 def line_from_orthonormal(U: gtsam.Rot3, W: gtsam.Rot2) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
     """Plücker (d, m) with |d| = 1 of the orthonormal representation (U, W)."""
-    u = U.matrix()
-    c, s = W.c(), W.s()
-    s_abs = max(abs(s), 1e-300)  # s = 0 is a line at infinity, excluded by the gates
-    return u[:, 1] * (1.0 if s >= 0 else -1.0), u[:, 0] * c / s_abs
+    d, m = plucker_from_orthonormal(U.matrix(), (W.c(), W.s()))
+    s_abs = max(abs(W.s()), 1e-300)  # s = 0 is a line at infinity, excluded by the gates
+    return d / s_abs, m / s_abs
 
 
 # --------------------------------------------------------------------------- builder
