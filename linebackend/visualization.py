@@ -58,6 +58,7 @@ from typing import Any
 import gtsam
 import numpy as np
 
+from linebackend.batch import BatchConfig, active_graph, run_batch
 from linebackend.errors import LineBackendError
 from linebackend.evaluation import evaluate, point_line_distance, umeyama_alignment
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key
@@ -868,40 +869,33 @@ def replay_batch(
 ) -> ReplayResult:
     """Batch Levenberg–Marquardt, logging the map after each iteration (``iteration`` timeline).
 
-    Iteration 0 is the initial guess (dead reckoning and the triangulated lines). Stops after
-    ``max_iterations`` or when the error decreases by less than ``relative_tolerance``. Only
-    the first LM round is replayed: the χ² outlier rounds of
-    :func:`linebackend.batch.run_batch` are not (the batch module has no per-iteration hook
-    that hands out the values).
+    Iteration 0 is the initial guess (dead reckoning and the triangulated lines); then every
+    iteration of :func:`linebackend.batch.run_batch`, its χ² outlier rounds included (at most
+    ``max_iterations`` per round, stopping when the error decreases by less than
+    ``relative_tolerance``). The logged cost is that of the graph active at the time.
     """
     if not frames:
         raise LineBackendError("the log holds no frames")
-    builder, graph, values = build_batch_graph(header, frames, graph_config)
+    builder, _, values = build_batch_graph(header, frames, graph_config)
     recorder.log_setup(header, groundtruth)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams())
-    logged = []
+    logged: list[int] = []
+    snapshots: list[MapSnapshot] = []
 
-    def log(iteration: int, current: gtsam.Values) -> MapSnapshot:
+    def log(current: gtsam.Values) -> None:
+        iteration = len(logged)
         recorder.set_iteration(iteration)
         snapshot = snapshot_from_values(builder, current)
         _log_state(recorder, builder, snapshot, colouring, groundtruth)
-        recorder.log_scalar("cost", graph.error(current))
+        recorder.log_scalar("cost", active_graph(builder).error(current))
         if snapshot.world_T_camera:
             recorder.log_camera(snapshot.world_T_camera[-1])
         logged.append(iteration)
-        return snapshot
+        snapshots.append(snapshot)
 
-    snapshot = log(0, values)
-    previous = graph.error(values)
-    for iteration in range(1, max_iterations + 1):
-        optimizer.iterate()
-        current = optimizer.values()
-        snapshot = log(iteration, current)
-        error = graph.error(current)
-        if previous - error <= relative_tolerance * max(previous, 1e-300):
-            break
-        previous = error
-    return ReplayResult(builder, snapshot, values=optimizer.values(), iterations_logged=logged)
+    log(values)
+    config = BatchConfig(max_iterations=max_iterations, relative_error_tol=relative_tolerance)
+    result = run_batch(builder, values, config, on_iteration=log)
+    return ReplayResult(builder, snapshots[-1], values=result.estimate, iterations_logged=logged)
 
 
 # --------------------------------------------------------------------------- refine hook
