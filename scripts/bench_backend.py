@@ -53,9 +53,15 @@ def main() -> None:
     slot_to_record: dict[int, int] = {}
     original_update = runner._update
 
+    line_reeliminated = []
+    line_recalculated = []
+
     def recording(graph, values, records, removals, new_landmarks):
         removed = [slot_to_record[s] for s in removals if s in slot_to_record]
         result = original_update(graph, values, records, removals, new_landmarks)
+        if result is not None:
+            line_reeliminated.append(result.getVariablesReeliminated())
+            line_recalculated.append(result.getFactorsRecalculated())
         for index in records:
             slot_to_record[builder.records[index].graph_index] = index
         updates.append((list(records), removed, list(values.keys())))
@@ -83,6 +89,8 @@ def main() -> None:
     point_slot: dict[int, int] = {}
     point_update = []
     point_full = point_reorder = point_relinearized = 0
+    point_reeliminated = []
+    point_recalculated = []
     for records, removed, value_keys in updates:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
@@ -116,6 +124,8 @@ def main() -> None:
             point_slot[index] = int(slot)
         n = isam.getLinearizationPoint().size()
         point_relinearized += result.getVariablesRelinearized()
+        point_reeliminated.append(result.getVariablesReeliminated())
+        point_recalculated.append(result.getFactorsRecalculated())
         point_full += result.getVariablesRelinearized() >= FULL_RELINEARISATION_FRACTION * n
         point_reorder += bool(result.getBatchReorderTriggered())
 
@@ -139,6 +149,10 @@ def main() -> None:
         "line_variables_relinearised_total": int(sum(u.relinearized for u in runner.updates)),
         "point_variables_relinearised_total": int(point_relinearized),
         "line_factors_removed_total": int(sum(u.removed_factors for u in runner.updates)),
+        "line_variables_reeliminated_total": int(sum(line_reeliminated)),
+        "point_variables_reeliminated_total": int(sum(point_reeliminated)),
+        "line_factors_recalculated_total": int(sum(line_recalculated)),
+        "point_factors_recalculated_total": int(sum(point_recalculated)),
         "point_batch_reorders": int(point_reorder),
         "batch_total_s (iSAM2 + LM)": batch_total,
         "batch_lm_s": batch.line_map.stats["stage_seconds"].get("batch_s"),
