@@ -92,11 +92,12 @@ def _plot_top_down(plt, result: CaseResult, path: Path) -> None:
         ax.plot([p[0], q[0]], [p[1], q[1]], color="0.75", lw=1.5)
     for p, q in result.series.get("estimated_lines", []):
         ax.plot([p[0], q[0]], [p[1], q[1]], color="tab:red", lw=0.8)
-    for key, style, label in (("true_xy", "k--", "true trajectory"),
-                              ("estimated_xy", "b-", "estimated trajectory")):
+    for key, style, width, label in (("estimated_xy", "b-", 2.5, "estimated trajectory"),
+                                     ("true_xy", "k--", 1.0, "true trajectory")):
         xy = result.series.get(key) or []
-        if xy:
-            ax.plot([x for x, _ in xy], [y for _, y in xy], style, lw=1, label=label)
+        if xy:  # the truth dashed on top of the wider estimate, so both stay visible
+            ax.plot([x for x, _ in xy], [y for _, y in xy], style, lw=width, alpha=0.8,
+                    label=label)
     ax.plot([], [], color="0.75", label="true lines")
     ax.plot([], [], color="tab:red", label="estimated lines")
     ax.set_aspect("equal")
