@@ -19,6 +19,7 @@ import json
 import math
 import multiprocessing
 import os
+import statistics
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -90,6 +91,8 @@ class RegressionCase:
     observations: ObservationKind = ObservationKind.ANALYTIC
     noise_free: bool = False
     seed: int = 0
+    #: metrics are medians over the seeds ``seed, seed + 1, …, seed + repeats − 1``
+    repeats: int = 1
     mode: str = "isam2"
     scene_size: int | None = None
 
@@ -103,6 +106,10 @@ class RegressionCase:
 def _sweep(prefix: str, base: RegressionCase, **axes: Sequence[Any]) -> list[RegressionCase]:
     ((axis, values),) = axes.items()
     return [replace(base, name=f"{prefix}_{axis}={value}", **{axis: value}) for value in values]
+
+
+#: Seeds per case of the full suite (metrics are their medians).
+FULL_SUITE_SEEDS = 3
 
 
 def _full_suite() -> list[RegressionCase]:
@@ -124,12 +131,12 @@ def _full_suite() -> list[RegressionCase]:
     cases += _sweep("room", RegressionCase("room"), outlier_rate=(0.0, 0.05, 0.15))
     cases += _sweep("corridor", RegressionCase("corridor", scene="corridor"),
                     outlier_rate=(0.0, 0.05, 0.15))
-    return cases
+    return [replace(case, repeats=FULL_SUITE_SEEDS) for case in cases]
 
 
-#: Named suites. ``quick`` is part of the test suite; ``full`` covers every scene type, noise-free
-#: and σ = 0.5, 1, 2 px, 0/5/15 % wrong associations, forward motion, LSD on rendered frames,
-#: iSAM2 and batch.
+#: Named suites. ``quick`` (one seed per case) is part of the test suite; ``full`` (medians over
+#: three seeds per case) covers every scene type, noise-free and σ = 0.5, 1, 2 px, 0/5/15 % wrong
+#: associations, forward motion, LSD on rendered frames, iSAM2 and batch.
 SUITES: dict[str, Callable[[], list[RegressionCase]]] = {
     "quick": lambda: [
         RegressionCase("room_noise_free_quick", frames=15, noise_free=True),
@@ -196,6 +203,17 @@ class SuiteOutcome:
 
 # -- running one case ------------------------------------------------------------------------------
 
+def _number(value: Any) -> float:
+    """Return a metric as a float; ``None`` (JSON's "no value") becomes NaN."""
+    return math.nan if value is None else float(value)
+
+
+def _median(values: list[float]) -> float:
+    """Median of the finite values; NaN when there is none."""
+    finite = [v for v in values if math.isfinite(v)]
+    return float(statistics.median(finite)) if finite else math.nan
+
+
 def run_case(case: RegressionCase, rrd_dir: Path | None = None) -> CaseResult:
     """Simulate, refine and evaluate one case in this process.
 
@@ -213,37 +231,44 @@ def run_case(case: RegressionCase, rrd_dir: Path | None = None) -> CaseResult:
         config = ObservationConfig(pixel_sigma=case.pixel_sigma, outlier_rate=case.outlier_rate)
     if case.observations is ObservationKind.RENDER:
         config = replace(config, mode=ObservationMode.RENDER)
-    log = simulate(case.scene, case.trajectory, frames=case.frames, seed=case.seed,
-                   config=config, scene_size=case.scene_size)
-    result = refine_frames(log.header, log.frames, RefineConfig(mode=Mode(case.mode)))
-    report = evaluate_map(result.line_map, log.groundtruth)
-    report_json = report.to_json()
-    if rrd_dir is not None:
-        from linebackend.visualization import record_refinement
+    per_seed: list[dict[str, float]] = []
+    series: dict[str, Any] = {}
+    for seed in range(case.seed, case.seed + case.repeats):
+        log = simulate(case.scene, case.trajectory, frames=case.frames, seed=seed,
+                       config=config, scene_size=case.scene_size)
+        result = refine_frames(log.header, log.frames, RefineConfig(mode=Mode(case.mode)))
+        report_json = evaluate_map(result.line_map, log.groundtruth).to_json()
+        observed = max(report_json.get("lines_observed", 0), 1)
+        per_seed.append({  # a metric without a value (no line estimated) is NaN
+            "ate_rmse_m": _number(report_json["ate_rmse_m"]),
+            "line_angle_deg_median": _number(report_json["line_angle_deg_median"]),
+            "line_dist_m_median": _number(report_json["line_dist_m_median"]),
+            "reprojection_rmse_px": _number(result.stats.reprojection_rmse_px),
+            "lines_estimated_fraction": float(report_json["lines_estimated"]) / observed,
+        })
+        if seed != case.seed:
+            continue
+        # the plots and the recording show the first seed
+        if rrd_dir is not None:
+            from linebackend.visualization import record_refinement
 
-        Path(rrd_dir).mkdir(parents=True, exist_ok=True)
-        record_refinement(result, Path(rrd_dir) / f"{case.name}.rrd",
-                          groundtruth=log.groundtruth, header=log.header)
-    observed = max(report_json.get("lines_observed", 0), 1)
-    metrics = {
-        "ate_rmse_m": float(report_json["ate_rmse_m"]),
-        "line_angle_deg_median": float(report_json["line_angle_deg_median"]),
-        "line_dist_m_median": float(report_json["line_dist_m_median"]),
-        "reprojection_rmse_px": float(result.stats.reprojection_rmse_px),
-        "lines_estimated_fraction": float(report_json["lines_estimated"]) / observed,
-    }
-    series = {
-        "update_seconds": list(result.update_seconds),
-        "iteration_costs": list(result.iteration_costs),
-        "true_lines": [[list(map(float, p)), list(map(float, q))]
-                       for p, q in log.groundtruth.lines.values()],
-        "estimated_lines": [[list(map(float, x)) for x in line.endpoints_world]
-                            for line in result.line_map.lines],
-        "true_xy": [list(map(float, pose.translation()[:2]))
-                    for _, pose in sorted(log.groundtruth.poses.items())],
-        "estimated_xy": [list(map(float, p.world_T_camera.translation()[:2]))
-                         for p in result.line_map.poses],
-    }
+            Path(rrd_dir).mkdir(parents=True, exist_ok=True)
+            record_refinement(result, Path(rrd_dir) / f"{case.name}.rrd",
+                              groundtruth=log.groundtruth, header=log.header)
+        series = {
+            "update_seconds": list(result.update_seconds),
+            "iteration_costs": list(result.iteration_costs),
+            "true_lines": [[list(map(float, p)), list(map(float, q))]
+                           for p, q in log.groundtruth.lines.values()],
+            "estimated_lines": [[list(map(float, x)) for x in line.endpoints_world]
+                                for line in result.line_map.lines],
+            "true_xy": [list(map(float, pose.translation()[:2]))
+                        for _, pose in sorted(log.groundtruth.poses.items())],
+            "estimated_xy": [list(map(float, p.world_T_camera.translation()[:2]))
+                             for p in result.line_map.poses],
+        }
+    # the median over seeds: one unlucky seed does not decide a regression
+    metrics = {name: _median([m[name] for m in per_seed]) for name in per_seed[0]}
     return CaseResult(case, metrics=metrics, series=series,
                       seconds=time.perf_counter() - start)
 
@@ -314,7 +339,8 @@ def read_baselines(path: Path) -> dict[str, dict[str, float]]:
         raise LineBackendError(f"{path}: not valid JSON ({exc})") from exc
     if document.get("format") != "linebackend.baselines" or document.get("version") != 1:
         raise LineBackendError(f"{path}: not a linebackend.baselines version 1 file")
-    return {name: entry["metrics"] for name, entry in document["cases"].items()}
+    return {name: {metric: _number(value) for metric, value in entry["metrics"].items()}
+            for name, entry in document["cases"].items()}
 
 
 def write_baselines(path: Path, suite: str, results: Sequence[CaseResult]) -> None:
@@ -325,7 +351,9 @@ def write_baselines(path: Path, suite: str, results: Sequence[CaseResult]) -> No
         "suite": suite,
         "tolerances": {name: {"direction": t.direction.value, "relative": t.relative,
                               "absolute": t.absolute} for name, t in METRIC_TOLERANCES.items()},
-        "cases": {r.case.name: {"case": r.case.to_json(), "metrics": r.metrics}
+        "cases": {r.case.name: {"case": r.case.to_json(),
+                                "metrics": {k: None if math.isnan(v) else v
+                                            for k, v in r.metrics.items()}}
                   for r in results if not r.failed},
     }
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -128,3 +128,20 @@ def test_regress_command_writes_report_and_recordings(tmp_path, capsys):
         assert main(["regress", "--suite", "tiny", "--baseline-dir", str(tmp_path / "b")]) == 0
     finally:
         del regression.SUITES["tiny"]
+
+
+def test_metric_without_value_round_trips_and_median_ignores_it(tmp_path):
+    """A case whose lines all fail to initialise has no line errors: NaN, stored as null."""
+    result = CaseResult(RegressionCase("empty"),
+                        metrics={**GOOD, "line_angle_deg_median": math.nan})
+    path = tmp_path / "b.json"
+    write_baselines(path, "s", [result])
+    stored_json = json.loads(path.read_text())["cases"]["empty"]["metrics"]
+    assert stored_json["line_angle_deg_median"] is None
+    stored = read_baselines(path)
+    assert math.isnan(stored["empty"]["line_angle_deg_median"])
+    assert not any(c.regressed for c in compare([result], stored))  # NaN vs NaN: unchanged
+    later = CaseResult(RegressionCase("empty"), metrics=GOOD)
+    assert not any(c.regressed for c in compare([later], stored))
+    assert regression._median([math.nan, 2.0, 4.0]) == 3.0
+    assert math.isnan(regression._median([math.nan]))
