@@ -1,8 +1,10 @@
 """A tiny progress bar on stderr (no dependency).
 
-``ProgressBar(total, label)`` draws ``label [#####.....] 50/100 12.3 fps`` on one line, redrawn
-at most every ``min_interval_s``; it draws nothing when the stream is not a terminal (unless
-``enabled=True``), so logs and pipes stay clean.
+``ProgressBar(total, label)`` draws ``label [#####.....] 50/100 12.3/s`` on one line of a
+terminal, redrawn at most every ``min_interval_s``. On a stream that is not a terminal it draws
+nothing unless ``enabled=True``; then it writes a plain line at every 10 % instead
+(``label: frame 30/100 (30%, 1.2 s)``), so logs of long runs show progress without carriage
+returns.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ class ProgressBar:
         enabled: bool | None = None,
         width: int = 30,
         min_interval_s: float = 0.1,
+        unit: str = "frame",
     ) -> None:
         self.total = max(int(total), 0)
         self.label = label
@@ -30,6 +33,9 @@ class ProgressBar:
         if enabled is None:
             enabled = bool(getattr(self.stream, "isatty", lambda: False)())
         self.enabled = enabled
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.unit = unit
+        self._last_percent = -1
         self.width = width
         self.min_interval_s = min_interval_s
         self._start = time.perf_counter()
@@ -41,8 +47,18 @@ class ProgressBar:
         self.done = int(done)
         if total is not None:
             self.total = int(total)
+        if not self.enabled:
+            return
         now = time.perf_counter()
-        if self.enabled and (now - self._last_draw >= self.min_interval_s or done >= self.total):
+        if not self.tty:
+            percent = 100 * self.done // self.total if self.total else 100
+            if percent != self._last_percent and (percent % 10 == 0 or self.done >= self.total):
+                self._last_percent = percent
+                self.stream.write(f"{self.label}: {self.unit} {self.done}/{self.total} "
+                                  f"({percent}%, {now - self._start:.1f} s)\n")
+                self.stream.flush()
+            return
+        if now - self._last_draw >= self.min_interval_s or done >= self.total:
             self._last_draw = now
             self._draw(now)
 
@@ -60,7 +76,7 @@ class ProgressBar:
 
     def close(self) -> None:
         """Finish the line."""
-        if self.enabled:
+        if self.enabled and self.tty:
             self._draw(time.perf_counter())
             self.stream.write("\n")
             self.stream.flush()

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from dataclasses import replace
 
 from linebackend.errors import InputError
+from linebackend.progress import ProgressBar
 
 #: Runs with at least this many frames (or any render run) report progress even without a TTY.
 LONG_RUN_FRAMES = 1000
@@ -155,32 +155,6 @@ def config_from_args(args: argparse.Namespace):
         raise InputError(f"invalid observation setting: {exc}") from None
 
 
-class _Progress:
-    """A one-line progress report on stderr (carriage return on a terminal)."""
-
-    def __init__(self, stream, tty: bool):
-        self.stream = stream
-        self.tty = tty
-        self.start = time.perf_counter()
-        self.last_percent = -1
-
-    def __call__(self, done: int, total: int) -> None:
-        percent = 100 * done // total
-        if percent == self.last_percent:
-            return
-        if not self.tty and percent % 10 and done != total:
-            return
-        self.last_percent = percent
-        elapsed = time.perf_counter() - self.start
-        text = f"simulate: frame {done}/{total} ({percent}%, {elapsed:.1f} s)"
-        if self.tty:
-            end = "\n" if done == total else ""
-            self.stream.write("\r" + text + end)
-        else:
-            self.stream.write(text + "\n")
-        self.stream.flush()
-
-
 def run(args: argparse.Namespace) -> int:
     """Generate the log and write both files; print a one-line summary."""
     from linebackend.datasets.synthetic import simulate
@@ -194,7 +168,8 @@ def run(args: argparse.Namespace) -> int:
     stderr = sys.stderr
     tty = bool(getattr(stderr, "isatty", lambda: False)())
     long_run = args.frames >= LONG_RUN_FRAMES or args.observations == "render"
-    progress = _Progress(stderr, tty) if (not args.quiet and (tty or long_run)) else None
+    progress = ProgressBar(args.frames, "simulate", stream=stderr,
+                           enabled=not args.quiet and (tty or long_run))
     log = simulate(
         scene=args.scene,
         trajectory=args.trajectory,
@@ -204,6 +179,7 @@ def run(args: argparse.Namespace) -> int:
         scene_size=args.scene_size,
         progress=progress,
     )
+    progress.close()
     write_segment_log(args.out, log.header, log.frames)
     write_groundtruth(args.gt, log.groundtruth)
     if not args.quiet:
