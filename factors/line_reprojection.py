@@ -52,6 +52,12 @@ from the ``gtsam.Values`` being evaluated, recomputes *all* factors touching a c
 one vectorised numpy pass, and every factor then only checks (exactly, with ``equals(…, 0)``) that
 its own three values are the ones the cache was computed at and copies its rows out. Results are
 therefore exactly those of evaluating each factor on its own; only the cost is shared.
+
+Reading every variable costs about 1 µs per variable, which on a grown map is most of an
+incremental update that only adds factors. So a factor never linearised yet (*fresh*: just made)
+that finds the cache stale refreshes only the fresh factors: it reads just their variables and
+computes them in one pass (when such a read changes a variable other factors were computed at,
+those are marked stale). Any other stale factor triggers the full refresh above.
 """
 
 from __future__ import annotations
@@ -268,8 +274,10 @@ class LineReprojectionBatch:
         self.degeneracy_tol = float(degeneracy_tol)
         #: Number of factor evaluations that met a collapsed line image.
         self.degenerate_evaluations = 0
-        #: Number of cache refreshes (vectorised passes) so far.
+        #: Number of cache refreshes (vectorised passes) so far, and how many were of the
+        #: fresh (never linearised) factors only.
         self.refreshes = 0
+        self.fresh_refreshes = 0
         #: Factor rows computed error-only, and with Jacobians, so far.
         self.error_rows = 0
         self.jacobian_rows = 0
@@ -290,6 +298,8 @@ class LineReprojectionBatch:
         self._f_measurements = _GrowingColumns(MEASUREMENT_ROWS)
         self._f_active = _GrowingArray((), dtype=np.bool_)
         self._level = bytearray()  # per factor: _STALE, _ERROR or _JACOBIANS
+        self._fresh_flag = bytearray()  # per factor: 1 until first computed with Jacobians
+        self._fresh: list[int] = []  # the factors flagged fresh (and maybe a few no longer)
         self._e = _GrowingArray((RESIDUAL_DIM,))
         self._J_pose = _GrowingArray((RESIDUAL_DIM, POSE_DOF))
         self._J_u = _GrowingArray((RESIDUAL_DIM, ROT3_DOF))
@@ -341,6 +351,8 @@ class LineReprojectionBatch:
         self._f_measurements.append((fx, fy, cx, cy, *start, *end))
         self._f_active.append(True)
         self._level.append(_STALE)
+        self._fresh_flag.append(1)
+        self._fresh.append(index)
         results = (self._e, self._J_pose, self._J_u, self._J_w)
         capacity = len(self._e._data)
         for arr in results:
@@ -360,6 +372,7 @@ class LineReprojectionBatch:
         """
         self._f_active.view[index] = False
         self._level[index] = _STALE
+        self._fresh_flag[index] = 0  # a later evaluation takes the full refresh
 
     def clear_cache(self) -> None:
         """Forget all cached evaluations (the factors stay valid)."""
@@ -391,12 +404,16 @@ class LineReprojectionBatch:
 
         return evaluate
 
-    def _read_poses(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
-        """Read every pose slot from ``values``; returns (present, changed) masks."""
+    def _read_poses(self, values: gtsam.Values, which=None) -> tuple[np.ndarray, np.ndarray]:
+        """Read the pose slots ``which`` (default: all) from ``values``.
+
+        Returns (present, changed) masks over all slots.
+        """
         present = np.zeros(len(self._pose_keys), dtype=bool)
         slots, matrices = [], []
-        pose_obj = self._pose_obj
-        for slot, key in enumerate(self._pose_keys):
+        pose_obj, pose_keys = self._pose_obj, self._pose_keys
+        for slot in range(len(pose_keys)) if which is None else which:
+            key = pose_keys[slot]
             try:
                 world_T_camera = values.atPose3(key)
             except RuntimeError:  # absent from these values, or not a Pose3 there
@@ -412,12 +429,16 @@ class LineReprojectionBatch:
             rows = np.empty((0, POSE_ROWS))
         return present, self._store_changed(self._pose_columns.view, present, slots, rows)
 
-    def _read_lines(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
-        """Read every line slot (U and W) from ``values``; returns (present, changed) masks."""
+    def _read_lines(self, values: gtsam.Values, which=None) -> tuple[np.ndarray, np.ndarray]:
+        """Read the line slots ``which`` (default: all; U and W) from ``values``.
+
+        Returns (present, changed) masks over all slots.
+        """
         present = np.zeros(len(self._line_keys), dtype=bool)
         slots, u_matrices, w_angles = [], [], []
-        u_obj, w_obj = self._u_obj, self._w_obj
-        for slot, (u_key, w_key) in enumerate(self._line_keys):
+        u_obj, w_obj, line_keys = self._u_obj, self._w_obj, self._line_keys
+        for slot in range(len(line_keys)) if which is None else which:
+            u_key, w_key = line_keys[slot]
             try:
                 U = values.atRot3(u_key)
                 W = values.atRot2(w_key)
@@ -453,8 +474,16 @@ class LineReprojectionBatch:
         return changed
 
     def _refresh(self, values: gtsam.Values, need: int, caller: int) -> None:
-        """Read all variables from ``values`` and recompute every factor touching a changed one."""
+        """Bring factor ``caller`` (and others at the same time) up to date with ``values``.
+
+        A fresh caller refreshes the fresh factors only; any other reads all variables and
+        recomputes every factor touching a changed one.
+        """
         self.refreshes += 1
+        if self._fresh_flag[caller]:
+            self.fresh_refreshes += 1
+            self._refresh_fresh(values, need, caller)
+            return
         pose_present, pose_changed = self._read_poses(values)
         line_present, line_changed = self._read_lines(values)
         f_pose, f_line = self._f_pose.view, self._f_line.view
@@ -468,6 +497,48 @@ class LineReprojectionBatch:
             return
         if len(todo) == len(level):  # everything (e.g. a new linearisation point): slice, no gather
             todo = slice(None)
+        self._compute(todo, need)
+        del level
+        if need == _JACOBIANS and self._fresh:
+            self._drop_computed_fresh()
+
+    def _refresh_fresh(self, values: gtsam.Values, need: int, caller: int) -> None:
+        """Read the variables of the fresh factors only and compute those factors."""
+        self._f_active.view[caller] = True
+        fresh = np.asarray(self._fresh, dtype=np.int64)
+        f_pose, f_line = self._f_pose.view, self._f_line.view
+        pose_slots, line_slots = np.unique(f_pose[fresh]), np.unique(f_line[fresh])
+        # Slots read before (not NaN) whose value changes: factors computed there go stale.
+        pose_known = ~np.isnan(self._pose_columns.view[0, pose_slots])
+        line_known = ~np.isnan(self._line_columns.view[0, line_slots])
+        pose_present, pose_changed = self._read_poses(values, pose_slots.tolist())
+        line_present, line_changed = self._read_lines(values, line_slots.tolist())
+        level = np.frombuffer(self._level, dtype=np.int8)  # a view: released on return
+        if pose_changed[pose_slots[pose_known]].any() or line_changed[line_slots[line_known]].any():
+            level[pose_changed[f_pose] | line_changed[f_line]] = _STALE
+        todo = fresh[(level[fresh] < need) & self._f_active.view[fresh]
+                     & pose_present[f_pose[fresh]] & line_present[f_line[fresh]]]
+        del level
+        if len(todo):
+            self._compute(todo, need)
+        if need == _JACOBIANS:
+            self._drop_computed_fresh()
+
+    def _drop_computed_fresh(self) -> None:
+        """Unflag the fresh factors now computed with Jacobians."""
+        level, flag = self._level, self._fresh_flag
+        keep = []
+        for index in self._fresh:
+            if level[index] == _JACOBIANS:
+                flag[index] = 0
+            elif flag[index]:
+                keep.append(index)
+        self._fresh = keep
+
+    def _compute(self, todo, need: int) -> None:
+        """Recompute the factors ``todo`` (indices or a slice) from the cached variables."""
+        f_pose, f_line = self._f_pose.view, self._f_line.view
+        level = np.frombuffer(self._level, dtype=np.int8)
         with_jacobians = need == _JACOBIANS
         e, e_D_pose, e_D_U, e_D_W, degenerate = line_reprojection_errors(
             # np.take keeps the gathered columns C-contiguous (fancy indexing would not)

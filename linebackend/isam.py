@@ -117,6 +117,22 @@ def isam2_params(config: IsamConfig, stiff: bool = False) -> gtsam.ISAM2Params:
     return params
 
 
+def new_isam2(params: gtsam.ISAM2Params) -> tuple[gtsam.ISAM2, gtsam.Values]:
+    """A ``gtsam.ISAM2`` and a Python reference to its linearisation point; keep both alive.
+
+    Why the reference: a ``gtsam.CustomFactor`` evaluated inside iSAM2 receives iSAM2's
+    internal linearisation point, and pybind11 *copies* a ``Values`` that has no Python object
+    yet — every callback copied the whole estimate (measured: 0.12 ms per update grew to
+    1.05 ms after 400 updates of 30 trivial CustomFactors; on the 150-frame room log most of
+    the Python factor's cost inside ``ISAM2.update``). While a Python object refers to that
+    ``Values`` (``getLinearizationPoint()`` returns a reference, and the ISAM2 keeps the same
+    object for its lifetime), pybind11 hands the callbacks that object: no copy
+    (``tests/test_isam.py`` checks the callbacks see the very same object).
+    """
+    isam = gtsam.ISAM2(params)
+    return isam, isam.getLinearizationPoint()
+
+
 def _insert_like(values: gtsam.Values, key: int, source: gtsam.Values) -> None:
     """Copy the value of ``key`` (a pose, U or W by its symbol) from ``source``."""
     symbol = gtsam.Symbol(key).chr()
@@ -140,7 +156,7 @@ class IsamRunner:
         self.builder = builder
         self.config = config
         self._stiff = builder.pixel_sigma < builder.gate_sigma
-        self.isam = gtsam.ISAM2(isam2_params(config, self._stiff))
+        self.isam, self._linearization_point = new_isam2(isam2_params(config, self._stiff))
         self.estimate = gtsam.Values()
         self.updates: list[UpdateStats] = []
         self.outliers_removed = 0
@@ -325,7 +341,7 @@ class IsamRunner:
                 if gtsam.Symbol(key).chr() == ord("u")
                 else estimate.atRot2(key),
             )
-        self.isam = gtsam.ISAM2(isam2_params(self.config, self._stiff))
+        self.isam, self._linearization_point = new_isam2(isam2_params(self.config, self._stiff))
         result = self.isam.update(graph, values)
         self._assign(active, result)
         return graph

@@ -9,6 +9,12 @@ the same update as its line, the same removals (outlier gate) in the same update
 ISAM2 parameters. Measured per step: the time of
 ``ISAM2.update`` and, for the line pipeline, of the whole step (graph building, triangulation,
 outlier gate). Full relinearisations are read from ``ISAM2Result``.
+
+``--floor`` adds three more mirrors made only of C++ ``gtsam.LinearContainerFactor`` s (fixed
+Jacobians, no Python inside the update), each holding the Jacobian of the real factor at its
+insertion: points (a Point3 landmark: 6 + 3 columns), lines as in the product (Rot3 + Rot2
+variables: 6 + 3 + 1) and lines as one 4-DoF variable (6 + 4). They separate what the graph's
+structure costs iSAM2 from what the Python factor costs.
 """
 
 from __future__ import annotations
@@ -21,7 +27,8 @@ import gtsam
 import numpy as np
 
 from linebackend.datasets.synthetic import ObservationConfig, simulate
-from linebackend.factors.keys import pose_key
+from linebackend.factors.keys import line_u_key, line_w_key, pose_key
+from linebackend.factors.line_reprojection import LineReprojectionBatch
 from linebackend.graph import FactorKind, GraphBuilder
 from linebackend.isam import FULL_RELINEARISATION_FRACTION, IsamConfig, IsamRunner, isam2_params
 from linebackend.pipeline import Mode, refine_log
@@ -33,11 +40,43 @@ def _stats(seconds):
             "mean_ms": float(np.mean(a) * 1e3)}
 
 
+class _Mirror:
+    """An ISAM2 fed update by update with factors standing for the line run's records."""
+
+    def __init__(self, config: IsamConfig) -> None:
+        self.isam = gtsam.ISAM2(isam2_params(config))
+        self.slot: dict[int, int] = {}  # line-run record index -> slot in this ISAM2
+        self.seconds: list[float] = []
+        self.full = self.reorders = self.relinearized = 0
+        self.reeliminated: list[int] = []
+        self.recalculated: list[int] = []
+
+    def update(self, records, factors, values, removed) -> None:
+        """``factors[i]`` stands for line-run record ``records[i]``."""
+        graph = gtsam.NonlinearFactorGraph()
+        for factor in factors:
+            graph.add(factor)
+        removals = [self.slot[r] for r in removed if r in self.slot]
+        t0 = time.perf_counter()
+        result = self.isam.update(graph, values, removals)
+        self.seconds.append(time.perf_counter() - t0)
+        for index, slot in zip(records, result.getNewFactorsIndices(), strict=True):
+            self.slot[index] = int(slot)
+        n = self.isam.getLinearizationPoint().size()
+        self.relinearized += result.getVariablesRelinearized()
+        self.reeliminated.append(result.getVariablesReeliminated())
+        self.recalculated.append(result.getFactorsRecalculated())
+        self.full += result.getVariablesRelinearized() >= FULL_RELINEARISATION_FRACTION * n
+        self.reorders += bool(result.getBatchReorderTriggered())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--scene", default="room")
     parser.add_argument("--frames", type=int, default=150)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--floor", action="store_true",
+                        help="also run the C++-only LinearContainerFactor mirrors (see above)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
@@ -49,7 +88,7 @@ def main() -> None:
     config = IsamConfig()
     builder = GraphBuilder(log.header)
     runner = IsamRunner(builder, config)
-    updates = []  # (new record indices, removed record indices, new value keys)
+    updates = []  # (new record indices, removed record indices, new values, estimate before)
     slot_to_record: dict[int, int] = {}
     original_update = runner._update
 
@@ -58,46 +97,50 @@ def main() -> None:
 
     def recording(graph, values, records, removals, new_landmarks):
         removed = [slot_to_record[s] for s in removals if s in slot_to_record]
+        before = gtsam.Values(runner.estimate) if args.floor else None
         result = original_update(graph, values, records, removals, new_landmarks)
         if result is not None:
             line_reeliminated.append(result.getVariablesReeliminated())
             line_recalculated.append(result.getFactorsRecalculated())
         for index in records:
             slot_to_record[builder.records[index].graph_index] = index
-        updates.append((list(records), removed, list(values.keys())))
+        updates.append((list(records), removed, gtsam.Values(values), before))
         return result
 
-    runner._update = recording
-    t0 = time.perf_counter()
-    for frame in log.frames:
-        runner.step(frame)
-    line_total = time.perf_counter() - t0
-    line_update = [u.update_seconds for u in runner.updates]
-    line_step = [u.step_seconds for u in runner.updates]
-    line_full = sum(u.full_relinearisation for u in runner.updates)
-    line_reorder = sum(u.batch_reorder for u in runner.updates)
-
-    # -- point pipeline with the same topology: one point factor per line factor (same frame,
-    # same landmark), the same other factors, the same removals, in the same updates
+    # -- the mirrors, fed update by update right after the line run's step (outside its timing),
+    # so that every update of every pipeline follows the other pipelines' work (the CPU caches
+    # are as cold for the points as for the lines; measured: back to back, the point updates
+    # run 10-15 % faster than interleaved)
     rng = np.random.default_rng(1)
     gt = log.groundtruth
     calibration = log.header.camera.calibration()
     noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(2.45),
                                            gtsam.noiseModel.Isotropic.Sigma(2, 1.0))
-    isam = gtsam.ISAM2(isam2_params(config))
-    inserted: set[int] = set()
-    point_slot: dict[int, int] = {}
-    point_update = []
-    point_full = point_reorder = point_relinearized = 0
-    point_reeliminated = []
-    point_recalculated = []
-    for records, removed, value_keys in updates:
-        graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
+    unit = gtsam.noiseModel.Unit.Create(2)
+    kinds = ["point"] + (["floor_point", "floor_line_rot3_rot2", "floor_line_4dof"]
+                         if args.floor else [])
+    mirrors = {kind: _Mirror(config) for kind in kinds}
+    inserted: dict[int, np.ndarray] = {}
+    # The floor's Jacobians come from copies of the line factors in a batch of their own, so
+    # that evaluating them does not touch the line run's cache.
+    floor_batch = LineReprojectionBatch()
+
+    def mirror(records, removed, new_values, before):
+        factors = {kind: [] for kind in kinds}
+        values = {kind: gtsam.Values() for kind in kinds}
+        at_insertion = None
+        if args.floor:
+            at_insertion = gtsam.Values(before)
+            at_insertion.insert(new_values)
+        for key in new_values.keys():
+            if gtsam.Symbol(key).chr() == ord("x"):
+                for kind in kinds:
+                    values[kind].insert(key, new_values.atPose3(key))
         for index in records:
             record = builder.records[index]
             if record.kind is FactorKind.LINE:
                 j = record.line_id
+                x = pose_key(record.frame)
                 point_key = gtsam.symbol("l", j)
                 p, q = gt.lines.get(j, (np.zeros(3), np.ones(3)))
                 mid = 0.5 * (np.asarray(p) + np.asarray(q))
@@ -106,28 +149,65 @@ def main() -> None:
                     uv = cam.project(mid) + rng.normal(size=2)
                 except RuntimeError:
                     uv = np.array([0.0, 0.0])
-                graph.add(gtsam.GenericProjectionFactorCal3_S2(
-                    uv, noise, pose_key(record.frame), point_key, calibration))
-                if j not in inserted:
-                    values.insert(point_key, mid + rng.normal(scale=0.05, size=3))
-                    inserted.add(j)
+                point_factor = gtsam.GenericProjectionFactorCal3_S2(
+                    uv, noise, x, point_key, calibration)
+                factors["point"].append(point_factor)
+                new_point = j not in inserted
+                if new_point:
+                    inserted[j] = mid + rng.normal(scale=0.05, size=3)
+                    for kind in kinds:
+                        if kind != "floor_line_rot3_rot2":
+                            values[kind].insert(point_key, inserted[j] if kind != "floor_line_4dof"
+                                                else np.zeros(4))
+                if args.floor:
+                    at = gtsam.Values()
+                    at.insert(x, at_insertion.atPose3(x))
+                    at.insert(point_key, inserted[j])
+                    factors["floor_point"].append(gtsam.LinearContainerFactor(
+                        point_factor.linearize(at), at))
+                    segment = builder.tracks[j].segments_px[record.observation]
+                    u_key, w_key = line_u_key(j), line_w_key(j)
+                    copy = floor_batch.factor(x, u_key, w_key, calibration, segment[:2],
+                                              segment[2:], builder.line_noise)
+                    jacobian = copy.linearize(at_insertion)
+                    lin = gtsam.Values()
+                    for key in (x, u_key, w_key):
+                        _copy_value(lin, key, at_insertion)
+                    factors["floor_line_rot3_rot2"].append(
+                        gtsam.LinearContainerFactor(jacobian, lin))
+                    if new_point:
+                        for key in (u_key, w_key):
+                            _copy_value(values["floor_line_rot3_rot2"], key, at_insertion)
+                    a, b = jacobian.getA(), jacobian.getb()
+                    merged = gtsam.JacobianFactor(x, a[:, :6], point_key, a[:, 6:10], b, unit)
+                    lin4 = gtsam.Values()
+                    lin4.insert(x, at_insertion.atPose3(x))
+                    lin4.insert(point_key, np.zeros(4))
+                    factors["floor_line_4dof"].append(gtsam.LinearContainerFactor(merged, lin4))
             elif record.kind is not FactorKind.LINE_PRIOR:
-                graph.add(record.factor)
-        for key in value_keys:
-            if gtsam.Symbol(key).chr() == ord("x"):
-                values.insert(key, runner.estimate.atPose3(key))
-        removals = [point_slot[r] for r in removed if r in point_slot]
-        t1 = time.perf_counter()
-        result = isam.update(graph, values, removals)
-        point_update.append(time.perf_counter() - t1)
-        for index, slot in zip(records, result.getNewFactorsIndices()):
-            point_slot[index] = int(slot)
-        n = isam.getLinearizationPoint().size()
-        point_relinearized += result.getVariablesRelinearized()
-        point_reeliminated.append(result.getVariablesReeliminated())
-        point_recalculated.append(result.getFactorsRecalculated())
-        point_full += result.getVariablesRelinearized() >= FULL_RELINEARISATION_FRACTION * n
-        point_reorder += bool(result.getBatchReorderTriggered())
+                for kind in kinds:
+                    factors[kind].append(record.factor)
+            else:
+                raise SystemExit("bench_backend: line priors are not mirrored; run without them")
+        for kind in kinds:
+            mirrors[kind].update(records, factors[kind], values[kind], removed)
+
+    runner._update = recording
+    line_total = 0.0
+    mirrored = 0
+    for frame in log.frames:
+        t0 = time.perf_counter()
+        runner.step(frame)
+        line_total += time.perf_counter() - t0
+        for update in updates[mirrored:]:
+            mirror(*update)
+        mirrored = len(updates)
+    line_update = [u.update_seconds for u in runner.updates]
+    line_step = [u.step_seconds for u in runner.updates]
+    line_full = sum(u.full_relinearisation for u in runner.updates)
+    line_reorder = sum(u.batch_reorder for u in runner.updates)
+    point = mirrors["point"]
+    point_update = point.seconds
 
     # -- batch
     t2 = time.perf_counter()
@@ -145,24 +225,42 @@ def main() -> None:
         "line_fps_steps": args.frames / line_total,
         "line_full_relinearisations": int(line_full),
         "line_batch_reorders": int(line_reorder),
-        "point_full_relinearisations": int(point_full),
+        "point_full_relinearisations": int(point.full),
         "line_variables_relinearised_total": int(sum(u.relinearized for u in runner.updates)),
-        "point_variables_relinearised_total": int(point_relinearized),
+        "point_variables_relinearised_total": int(point.relinearized),
         "line_factors_removed_total": int(sum(u.removed_factors for u in runner.updates)),
         "line_variables_reeliminated_total": int(sum(line_reeliminated)),
-        "point_variables_reeliminated_total": int(sum(point_reeliminated)),
+        "point_variables_reeliminated_total": int(sum(point.reeliminated)),
         "line_factors_recalculated_total": int(sum(line_recalculated)),
-        "point_factors_recalculated_total": int(sum(point_recalculated)),
-        "point_batch_reorders": int(point_reorder),
+        "point_factors_recalculated_total": int(sum(point.recalculated)),
+        "point_batch_reorders": int(point.reorders),
         "batch_total_s (iSAM2 + LM)": batch_total,
         "batch_lm_s": batch.line_map.stats["stage_seconds"].get("batch_s"),
         "batch_lm_iterations": batch.stats.lm_iterations,
     }
+    for kind in kinds[1:]:
+        mirror = mirrors[kind]
+        report[f"{kind}_isam2_update"] = _stats(mirror.seconds)
+        report[f"{kind}_median_over_point_median"] = float(
+            np.median(mirror.seconds) / np.median(point_update))
+        report[f"{kind}_variables_reeliminated_total"] = int(sum(mirror.reeliminated))
+    if args.floor:
+        floor = np.median(mirrors["floor_point"].seconds)
+        for kind in kinds[2:]:
+            report[f"{kind}_median_over_floor_point_median"] = float(
+                np.median(mirrors[kind].seconds) / floor)
     if args.json:
         print(json.dumps(report, indent=1))
     else:
         for key, value in report.items():
             print(f"{key:40s} {value}")
+
+
+def _copy_value(values: gtsam.Values, key: int, source: gtsam.Values) -> None:
+    """Insert ``key`` (a pose, U or W, by its symbol) from ``source``."""
+    symbol = chr(gtsam.Symbol(key).chr())
+    value = {"x": source.atPose3, "u": source.atRot3, "w": source.atRot2}[symbol](key)
+    values.insert(key, value)
 
 
 if __name__ == "__main__":

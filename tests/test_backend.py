@@ -194,3 +194,44 @@ def test_batch_fixed_poses_moves_only_lines():
     assert covs and all(c is not None and c.shape == (4, 4) for c in covs)
     for c in covs:
         assert np.allclose(c, c.T, atol=1e-12) and np.all(np.linalg.eigvalsh(c) > 0)
+
+
+def test_isam2_callbacks_get_the_linearisation_point_without_a_copy():
+    """Custom factors inside the runner's ISAM2 see the Values object the runner holds.
+
+    pybind11 copies a ``Values`` without a Python object into every ``CustomFactor`` callback
+    (the whole estimate per factor); :func:`linebackend.isam.new_isam2` keeps a Python reference
+    to the linearisation point so the callbacks receive that object instead.
+    """
+    from linebackend.isam import IsamConfig, isam2_params, new_isam2
+
+    seen = []
+    unit = gtsam.noiseModel.Unit.Create(6)
+
+    def evaluate(this, values, H):  # noqa: ARG001
+        seen.append(values)
+        if H is not None:
+            H[0] = np.eye(6)
+        return np.zeros(6)
+
+    isam, linearization_point = new_isam2(isam2_params(IsamConfig()))
+    for k in range(5):
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        values.insert(gtsam.symbol("x", k), gtsam.Pose3())
+        graph.add(gtsam.CustomFactor(unit, [gtsam.symbol("x", k)], evaluate))
+        if k:
+            graph.add(gtsam.BetweenFactorPose3(gtsam.symbol("x", k - 1), gtsam.symbol("x", k),
+                                               gtsam.Pose3(), unit))
+        isam.update(graph, values)
+    assert len(seen) >= 5
+    assert all(values is linearization_point for values in seen)
+    assert linearization_point.size() == 5  # the live linearisation point, not a snapshot
+
+    # The runner itself holds the reference of its current ISAM2 (also after a rebuild).
+    log = simulate("room", frames=12, seed=3)
+    runner = IsamRunner(GraphBuilder(log.header))
+    for frame in log.frames:
+        runner.step(frame)
+    runner.finish()
+    assert runner._linearization_point is runner.isam.getLinearizationPoint()
+    assert runner._linearization_point.size() > 0

@@ -243,6 +243,33 @@ def test_cache_follows_values_mutated_in_place_and_alternating_values():
     assert not np.allclose(factor.unwhitenedError(values), moved)
 
 
+def test_fresh_factor_reading_a_changed_variable_marks_older_factors_stale():
+    """A new factor refreshes only the new factors; a value it reads that changed since older
+    factors were computed makes those older factors stale (else they would return old rows)."""
+    rng = np.random.default_rng(12)
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+    calibration, K, world_T_camera, p, q, start_px, end_px = random_configuration(rng)
+    U, W = orthonormal_from_points(p, q)
+    batch = LineReprojectionBatch()
+    older = batch.factor(POSE_KEY, U_KEY, W_KEY, calibration, start_px, end_px, noise)
+    values = values_of(world_T_camera, U, W)
+    older.linearize(values)
+    other_pose = gtsam.symbol("x", 2)
+    values.insert(other_pose, world_T_camera.retract(rng.normal(0, 0.05, 6)))
+    values.update(U_KEY, U.retract(rng.normal(0, 0.02, 3)))  # in place: the line moved
+    refreshes = batch.fresh_refreshes
+    newer = batch.factor(other_pose, U_KEY, W_KEY, calibration, start_px, end_px, noise)
+    newer.linearize(values)
+    assert batch.fresh_refreshes == refreshes + 1
+    for factor, pose in ((older, POSE_KEY), (newer, other_pose)):
+        alone = LineReprojectionBatch().factor(pose, U_KEY, W_KEY, calibration, start_px,
+                                               end_px, noise)
+        np.testing.assert_allclose(factor.unwhitenedError(values), alone.unwhitenedError(values),
+                                   rtol=1e-12)
+        got, expected = factor.linearize(values), alone.linearize(values)
+        np.testing.assert_allclose(got.getA(), expected.getA(), rtol=1e-12)
+
+
 def test_batch_shared_by_graphs_with_absent_and_differently_typed_keys():
     rng = np.random.default_rng(9)
     noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
