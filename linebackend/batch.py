@@ -25,6 +25,7 @@ import numpy as np
 
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.graph import CHI2_2DOF, POSE_DOF, FactorKind, GraphBuilder, ObservationState
+from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt
 
 #: Dimension of the line tangent [θ (3), φ (1)].
 LINE_DOF = 4
@@ -85,32 +86,19 @@ def _restrict(values: gtsam.Values, keys) -> gtsam.Values:
 
 
 def _optimise(graph, initial, config, costs, on_iteration=None):
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(config.max_iterations)
-    params.setRelativeErrorTol(config.relative_error_tol)
-    params.setAbsoluteErrorTol(config.absolute_error_tol)
-    if on_iteration is None:
-        def hook(iteration, error_before, error_after):
-            costs.append(float(error_after))
-
-        params.iterationHook = hook
-        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
-        estimate = optimizer.optimize()
-        return estimate, optimizer.iterations()
-    # Step by step, to hand every iterate to the caller; the same stopping rule as optimize().
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
-    previous = optimizer.error()
-    for _ in range(config.max_iterations):
-        optimizer.iterate()
-        current = optimizer.error()
-        costs.append(float(current))
-        on_iteration(optimizer.values())
-        decrease = previous - current
-        if (decrease < config.absolute_error_tol
-                or decrease < config.relative_error_tol * previous or current <= 0.0):
-            break
-        previous = current
-    return optimizer.values(), optimizer.iterations()
+    """LM (:mod:`linebackend.levenberg_marquardt`); appends the cost after every iteration."""
+    result = levenberg_marquardt(
+        graph,
+        initial,
+        LMParams(
+            max_iterations=config.max_iterations,
+            relative_error_tol=config.relative_error_tol,
+            absolute_error_tol=config.absolute_error_tol,
+        ),
+        on_iteration=on_iteration,
+    )
+    costs.extend(result.costs)
+    return result.values, result.iterations
 
 
 def _gate(

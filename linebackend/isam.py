@@ -43,6 +43,7 @@ import numpy as np
 
 from linebackend.factors.keys import line_u_key, line_w_key
 from linebackend.graph import CHI2_2DOF, FactorKind, GraphBuilder, ObservationState
+from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt
 from linebackend.types import Frame
 
 #: Fraction of the variables above which iSAM2 relinearises everything (GTSAM's rule).
@@ -118,7 +119,7 @@ def isam2_params(config: IsamConfig, stiff: bool = False) -> gtsam.ISAM2Params:
 
 
 def new_isam2(params: gtsam.ISAM2Params) -> tuple[gtsam.ISAM2, gtsam.Values]:
-    """A ``gtsam.ISAM2`` and a Python reference to its linearisation point; keep both alive.
+    """Make a ``gtsam.ISAM2`` and a Python reference to its linearisation point; keep both.
 
     Why the reference: a ``gtsam.CustomFactor`` evaluated inside iSAM2 receives iSAM2's
     internal linearisation point, and pybind11 *copies* a ``Values`` that has no Python object
@@ -127,7 +128,7 @@ def new_isam2(params: gtsam.ISAM2Params) -> tuple[gtsam.ISAM2, gtsam.Values]:
     the Python factor's cost inside ``ISAM2.update``). While a Python object refers to that
     ``Values`` (``getLinearizationPoint()`` returns a reference, and the ISAM2 keeps the same
     object for its lifetime), pybind11 hands the callbacks that object: no copy
-    (``tests/test_isam.py`` checks the callbacks see the very same object).
+    (``tests/test_backend.py`` checks that the callbacks see that very object).
     """
     isam = gtsam.ISAM2(params)
     return isam, isam.getLinearizationPoint()
@@ -256,21 +257,22 @@ class IsamRunner:
         values = gtsam.Values()
         for key in graph.keyVector():
             _insert_like(values, key, self.estimate)
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(self.config.final_relinearizations)
-        params.setRelativeErrorTol(self.config.final_relative_tol)
-        params.setAbsoluteErrorTol(0.0)
-        params.setDiagonalDamping(self.config.final_diagonal_damping)
-        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        params = LMParams(
+            max_iterations=self.config.final_relinearizations,
+            relative_error_tol=self.config.final_relative_tol,
+            absolute_error_tol=0.0,
+            diagonal_damping=self.config.final_diagonal_damping,
+        )
         try:
-            optimum = optimizer.optimize()
+            lm = levenberg_marquardt(graph, values, params)
         except RuntimeError as exc:
             if not _is_indeterminant(exc):
                 raise
             self._recover(exc, gtsam.Values(), [])
             self.estimate = self.isam.calculateEstimate()
             return
-        self.final_iterations += optimizer.iterations()
+        optimum = lm.values
+        self.final_iterations += lm.iterations
         # Polish by undamped Gauss–Newton steps (a fresh ISAM2 at the estimate): near the
         # optimum they converge quadratically, also along directions where LM's damping crawls
         # (measured: the scale of the map, fixed by the odometry alone). A step that raises the

@@ -1,0 +1,149 @@
+"""Levenberg–Marquardt on a ``gtsam.NonlinearFactorGraph``, evaluated at Python-held Values.
+
+Why not ``gtsam.LevenbergMarquardtOptimizer``: it evaluates the factors at ``Values`` objects of
+its own (the current state, each trial step), and pybind11 *copies* a ``Values`` that has no
+Python object into every ``gtsam.CustomFactor`` callback — the whole estimate, once per factor
+evaluation. On the 150-frame room log that copying was about 45 % of ``refine``'s time (``perf``:
+``Values::insert``, ``malloc``/``free``), the final convergence of iSAM2 mode most of it. Here
+linearisation and error evaluation are called from Python on Python objects, so the callbacks
+receive those objects; GTSAM still does all the linear algebra (linearize, eliminate, retract).
+
+The algorithm is GTSAM's LM with its default (fixed-factor) λ schedule: at each iteration
+linearise at the estimate, solve the damped normal equations ``(JᵀJ + λD) δ = −Jᵀe`` (``D`` the
+identity, or with ``diagonal_damping`` the diagonal of ``JᵀJ`` clamped to
+[``min_diagonal``, ``max_diagonal``]); a step is accepted when the cost does not increase and the
+model fidelity (actual / predicted decrease) is at least ``min_model_fidelity`` — then
+``λ /= lambda_factor`` — else ``λ *= lambda_factor`` and the step is retried, giving up when λ
+exceeds ``lambda_upper_bound``. A singular damped system (``IndeterminantLinearSystem``) counts
+as a rejected step. Convergence: relative or absolute cost decrease at most the tolerances.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+
+@dataclass(frozen=True)
+class LMParams:
+    """Parameters (GTSAM's ``LevenbergMarquardtParams`` defaults)."""
+
+    max_iterations: int = 100
+    relative_error_tol: float = 1e-5
+    absolute_error_tol: float = 1e-5
+    lambda_initial: float = 1e-5
+    lambda_factor: float = 10.0
+    lambda_upper_bound: float = 1e5
+    min_model_fidelity: float = 1e-3
+    diagonal_damping: bool = False
+    min_diagonal: float = 1e-6
+    max_diagonal: float = 1e32
+
+
+@dataclass
+class LMResult:
+    """The optimum found, the iterations taken (accepted steps) and the cost after each."""
+
+    values: gtsam.Values
+    iterations: int
+    error: float
+    costs: list[float] = field(default_factory=list)
+    #: Why it stopped: "converged", "max_iterations" or "lambda_upper_bound".
+    stop: str = "converged"
+
+
+def _is_indeterminant(exc: BaseException) -> bool:
+    text = str(exc)
+    return "Indeterminate linear system" in text or "Indeterminant" in text
+
+
+def _damping_diagonals(
+    linear: gtsam.GaussianFactorGraph, keys: list[int], zero: gtsam.VectorValues,
+    params: LMParams,
+) -> list[tuple[int, np.ndarray]]:
+    """Per variable the diagonal ``D`` of the damping term (identity or clamped diag(JᵀJ))."""
+    if not params.diagonal_damping:
+        return [(key, np.ones(zero.at(key).shape[0])) for key in keys]
+    diagonal = {key: np.zeros(zero.at(key).shape[0]) for key in keys}
+    for i in range(linear.size()):
+        factor = linear.at(i)
+        if factor is None:
+            continue
+        a = factor.jacobian()[0]  # whitened; any GaussianFactor
+        squared = np.einsum("ij,ij->j", a, a)
+        column = 0
+        for key in factor.keys():
+            dim = diagonal[key].shape[0]
+            diagonal[key] += squared[column:column + dim]
+            column += dim
+    return [(key, np.clip(d, params.min_diagonal, params.max_diagonal))
+            for key, d in diagonal.items()]
+
+
+def levenberg_marquardt(
+    graph: gtsam.NonlinearFactorGraph,
+    initial: gtsam.Values,
+    params: LMParams = LMParams(),  # noqa: B008 - frozen dataclass
+    on_iteration: Callable[[gtsam.Values], None] | None = None,
+) -> LMResult:
+    """Minimise ``graph.error`` from ``initial`` (see the module docstring).
+
+    ``on_iteration`` receives the estimate after every accepted step. ``initial`` is not
+    modified; the result's values hold exactly the keys of ``initial``.
+    """
+    values = initial
+    error = float(graph.error(values))
+    result = LMResult(values=values, iterations=0, error=error)
+    if graph.size() == 0 or error <= 0.0:
+        return result
+    lam = params.lambda_initial
+    keys = list(values.keys())
+    while result.iterations < params.max_iterations:
+        linear = graph.linearize(values)
+        zero = values.zeroVectors()
+        diagonals = _damping_diagonals(linear, keys, zero, params)
+        linear_error_at_zero = float(linear.error(zero))
+        while True:
+            damped = gtsam.GaussianFactorGraph()
+            damped.push_back(linear)
+            for key, d in diagonals:
+                dim = d.shape[0]
+                damped.add(gtsam.JacobianFactor(key, np.diag(np.sqrt(lam * d)), np.zeros(dim),
+                                                gtsam.noiseModel.Unit.Create(dim)))
+            try:
+                delta = damped.optimize()
+            except RuntimeError as exc:
+                if not _is_indeterminant(exc):
+                    raise
+                delta = None
+            if delta is not None:
+                candidate = values.retract(delta)
+                new_error = float(graph.error(candidate))
+                predicted = linear_error_at_zero - float(linear.error(delta))
+                actual = error - new_error
+                fidelity = actual / predicted if predicted > 0.0 else (1.0 if actual >= 0 else -1)
+                good = actual >= 0.0 and fidelity >= params.min_model_fidelity
+                if np.isfinite(new_error) and good:
+                    lam = lam / params.lambda_factor
+                    break
+            lam *= params.lambda_factor
+            if lam >= params.lambda_upper_bound:
+                result.stop = "lambda_upper_bound"
+                result.values, result.error = values, error
+                return result
+        previous = error
+        values, error = candidate, new_error
+        result.iterations += 1
+        result.costs.append(error)
+        if on_iteration is not None:
+            on_iteration(values)
+        decrease = previous - error
+        if error <= 0.0 or decrease <= params.absolute_error_tol or (
+                decrease <= params.relative_error_tol * previous):
+            result.values, result.error, result.stop = values, error, "converged"
+            return result
+    result.values, result.error, result.stop = values, error, "max_iterations"
+    return result

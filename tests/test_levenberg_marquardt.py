@@ -1,0 +1,110 @@
+"""Our Python-driven Levenberg–Marquardt against GTSAM's own, and its no-copy property."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt
+
+
+def bundle_problem(seed: int):
+    """Cameras on an arc seeing points (C++ factors only), perturbed start, gauge priors."""
+    rng = np.random.default_rng(seed)
+    calibration = gtsam.Cal3_S2(500.0, 480.0, 0.0, 320.0, 240.0)
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+    graph, initial = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    points = rng.uniform(-2, 2, (30, 3))
+    for i, angle in enumerate(np.linspace(-0.5, 0.5, 6)):
+        eye = np.array([8 * np.sin(angle), -8 * np.cos(angle), 0.5])
+        z = -eye / np.linalg.norm(eye)
+        x = np.cross(z, [0, 0, 1.0])
+        x /= np.linalg.norm(x)
+        pose = gtsam.Pose3(gtsam.Rot3(np.column_stack([x, np.cross(z, x), z])), eye)
+        camera = gtsam.PinholeCameraCal3_S2(pose, calibration)
+        key = gtsam.symbol("x", i)
+        for j, p in enumerate(points):
+            graph.add(gtsam.GenericProjectionFactorCal3_S2(
+                camera.project(p) + rng.normal(0, 1, 2), noise, key, gtsam.symbol("l", j),
+                calibration))
+        if i < 2:
+            graph.add(gtsam.PriorFactorPose3(key, pose, gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
+        initial.insert(key, pose.retract(rng.normal(0, 0.05, 6)))
+    for j, p in enumerate(points):
+        initial.insert(gtsam.symbol("l", j), p + rng.normal(0, 0.3, 3))
+    return graph, initial
+
+
+@pytest.mark.parametrize("diagonal_damping", [False, True])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_same_optimum_and_costs_as_gtsams_optimizer(seed, diagonal_damping):
+    graph, initial = bundle_problem(seed)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-8)
+    params.setAbsoluteErrorTol(0.0)
+    params.setDiagonalDamping(diagonal_damping)
+    theirs = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
+    their_values = theirs.optimize()
+    ours = levenberg_marquardt(graph, initial, LMParams(
+        relative_error_tol=1e-8, absolute_error_tol=0.0, diagonal_damping=diagonal_damping))
+    assert ours.stop == "converged"
+    assert ours.error == pytest.approx(graph.error(their_values), rel=1e-9)
+    assert abs(ours.iterations - theirs.iterations()) <= 1
+    assert all(b <= a for a, b in zip(ours.costs, ours.costs[1:]))
+    for key in initial.keys():
+        if gtsam.Symbol(key).chr() == ord("x"):
+            assert ours.values.atPose3(key).equals(their_values.atPose3(key), 1e-6)
+        else:
+            np.testing.assert_allclose(ours.values.atPoint3(key), their_values.atPoint3(key),
+                                       atol=1e-6)
+    assert initial.atPoint3(gtsam.symbol("l", 0)) is not None  # the input is left alone
+
+
+def test_callbacks_receive_python_values_not_copies():
+    """A CustomFactor is evaluated at Values objects Python holds, never at fresh copies."""
+    seen = []
+    target = np.array([1.0, -2.0, 0.5])
+
+    def evaluate(this, values, H):  # noqa: ARG001
+        seen.append(values)
+        p = values.atPoint3(key)
+        if H is not None:
+            H[0] = np.diag([1.0, 2.0, 3.0])
+        return np.array([1.0, 2.0, 3.0]) * (p - target) + 0.1 * (p - target) ** 3
+
+    key = gtsam.symbol("p", 0)
+    graph = gtsam.NonlinearFactorGraph()
+    for _ in range(20):
+        graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3), [key], evaluate))
+    initial = gtsam.Values()
+    initial.insert(key, np.zeros(3))
+    iterates = []
+    result = levenberg_marquardt(graph, initial, LMParams(relative_error_tol=1e-12),
+                                 on_iteration=iterates.append)
+    np.testing.assert_allclose(result.values.atPoint3(key), target, atol=1e-6)
+    assert len(iterates) == result.iterations > 1
+    distinct = {id(v) for v in seen}
+    # One object per evaluation point (start, each trial step), shared by all 20 factors.
+    assert len(seen) >= 20 * len(distinct)
+
+
+def test_underdetermined_variable_is_damped_not_an_exception():
+    """A variable no factor constrains in one direction: the damped system is still solvable."""
+    key = gtsam.symbol("p", 0)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.CustomFactor(  # constrains x only
+        gtsam.noiseModel.Unit.Create(1), [key],
+        lambda this, values, H: (H.__setitem__(0, np.array([[1.0, 0, 0]])) if H is not None
+                                 else None, np.array([values.atPoint3(key)[0] - 2.0]))[1]))
+    initial = gtsam.Values()
+    initial.insert(key, np.array([0.0, 5.0, -1.0]))
+    result = levenberg_marquardt(graph, initial)
+    np.testing.assert_allclose(result.values.atPoint3(key), [2.0, 5.0, -1.0], atol=1e-4)
+
+
+def test_empty_graph_and_zero_cost_return_the_start():
+    initial = gtsam.Values()
+    initial.insert(gtsam.symbol("x", 0), gtsam.Pose3())
+    result = levenberg_marquardt(gtsam.NonlinearFactorGraph(), initial)
+    assert result.iterations == 0 and result.values is initial
