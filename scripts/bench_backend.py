@@ -1,7 +1,7 @@
 """Benchmark of the backend: per-frame iSAM2 update latency of the line pipeline against the same
 graph topology built from GTSAM's C++ GenericProjectionFactorCal3_S2 (points), and batch time.
 
-Usage: python scripts/bench_backend.py [--scene room] [--frames 150] [--seed 0] [--json]
+Usage: python scripts/bench_backend.py [--scene room] [--frames 150] [--seed 0] [--floor] [--json]
 
 The point graph mirrors the line run update by update: the same odometry/prior factors, one
 point factor per line factor (same frame, same landmark id, same update), a landmark inserted in
