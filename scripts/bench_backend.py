@@ -6,9 +6,10 @@ Usage: python scripts/bench_backend.py [--scene room] [--frames 150] [--seed 0] 
 The point graph mirrors the line run update by update: the same odometry/prior factors, one
 point factor per line factor (same frame, same landmark id, same update), a landmark inserted in
 the same update as its line, the same removals (outlier gate) in the same updates, the same
-ISAM2 parameters. Measured per step: the time of
-``ISAM2.update`` and, for the line pipeline, of the whole step (graph building, triangulation,
-outlier gate). Full relinearisations are read from ``ISAM2Result``.
+ISAM2 parameters, fed right after each line step (outside its timing) so that every pipeline's
+update follows the others' work. Measured per step: the time of ``ISAM2.update`` and, for the
+line pipeline, of the whole step (graph building, triangulation, outlier gate). Full
+relinearisations are read from ``ISAM2Result``.
 
 ``--floor`` adds three more mirrors made only of C++ ``gtsam.LinearContainerFactor`` s (fixed
 Jacobians, no Python inside the update), each holding the Jacobian of the real factor at its
