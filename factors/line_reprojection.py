@@ -126,11 +126,15 @@ class _GrowingArray:
         return self._data[: self.size]
 
 
+_NEXT, _PREV = [1, 2, 0], [2, 0, 1]
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product of (3, n) component-major stacks (faster than ``np.cross`` on (n, 3))."""
-    return np.stack((a[1] * b[2] - a[2] * b[1],
-                     a[2] * b[0] - a[0] * b[2],
-                     a[0] * b[1] - a[1] * b[0]))
+    """Cross product over axis 0 of broadcastable ``(3, ...)`` stacks (component-major).
+
+    Faster than ``np.cross`` on ``(n, 3)``; one call covers several vectors per column.
+    """
+    return a[_NEXT] * b[_PREV] - a[_PREV] * b[_NEXT]
 
 
 #: Packed column layouts of :func:`line_reprojection_errors` (one column per factor).
@@ -198,7 +202,8 @@ def line_reprojection_errors(
     Uc = np.einsum("jin,jkn->kin", R, Uw if with_jacobians else Uw[:, :2])
     tau = np.einsum("jin,jn->in", R, world_t_camera)
     u1c, u2c = Uc[0], Uc[1]
-    tau_x_u2c = _cross(tau, u2c)
+    tau_x_uc = _cross(tau[:, None, :], Uc.transpose(1, 0, 2))  # [:, k] = τ × u_kc
+    tau_x_u2c = tau_x_uc[:, 1]
     m_c = c * u1c - s * tau_x_u2c
     d_c = s * u2c
 
@@ -229,14 +234,14 @@ def line_reprojection_errors(
     B[:, 1] = fx * (a2 - cy * inv_rho)
     B[:, 2] = fx * fy * inv_rho
 
-    e_D_pose = np.empty((len(c), RESIDUAL_DIM, POSE_DOF))
-    for k in range(RESIDUAL_DIM):
-        e_D_pose[:, k, 0:3] = _cross(B[k], m_c).T  # B·[m_c]× (row-wise b × m_c)
-        e_D_pose[:, k, 3:6] = _cross(B[k], d_c).T  # B·[d_c]×
+    # Rows B[k]·[m_c]× and B[k]·[d_c]× (row-wise b × m_c, b × d_c), both endpoints at once:
+    # cross of (3, k, 1, n) with (3, 1, [m_c, d_c], n), then (n, k, [m_c | d_c] × 3).
+    rows = _cross(B.transpose(1, 0, 2)[:, :, None, :], np.stack((m_c, d_c), axis=1)[:, None])
+    e_D_pose = rows.transpose(3, 1, 2, 0).reshape(len(c), RESIDUAL_DIM, POSE_DOF)
     u3c = Uc[2]
-    dm_D_theta = np.stack((-s * _cross(tau, u3c),  # columns ∂m_c/∂θ1, ∂θ2, ∂θ3
+    dm_D_theta = np.stack((-s * tau_x_uc[:, 2],  # columns ∂m_c/∂θ1, ∂θ2, ∂θ3
                            -c * u3c,
-                           c * u2c + s * _cross(tau, u1c)), axis=1)
+                           c * u2c + s * tau_x_uc[:, 0]), axis=1)
     dm_D_phi = -s * u1c - c * tau_x_u2c
     e_D_U = np.einsum("kin,ijn->nkj", B, dm_D_theta)
     e_D_W = np.einsum("kin,in->nk", B, dm_D_phi)[:, :, None]
@@ -410,7 +415,7 @@ class LineReprojectionBatch:
         Returns (present, changed) masks over all slots.
         """
         present = np.zeros(len(self._pose_keys), dtype=bool)
-        slots, matrices = [], []
+        found, slots, matrices = [], [], []
         pose_obj, pose_keys = self._pose_obj, self._pose_keys
         for slot in range(len(pose_keys)) if which is None else which:
             key = pose_keys[slot]
@@ -418,11 +423,15 @@ class LineReprojectionBatch:
                 world_T_camera = values.atPose3(key)
             except RuntimeError:  # absent from these values, or not a Pose3 there
                 continue
-            pose_obj[slot] = world_T_camera  # equal or new: the cache now holds these values
+            found.append(slot)
+            cached = pose_obj[slot]
+            if cached is not None and world_T_camera.equals(cached, 0.0):
+                continue  # the slot's columns hold exactly this pose
+            pose_obj[slot] = world_T_camera  # the cache now holds these values
             slots.append(slot)
             matrices.append(world_T_camera.matrix())
+        present[found] = True
         if slots:
-            present[slots] = True
             matrices = np.array(matrices)
             rows = np.concatenate((matrices[:, :3, :3].reshape(-1, 9), matrices[:, :3, 3]), axis=1)
         else:
@@ -435,7 +444,7 @@ class LineReprojectionBatch:
         Returns (present, changed) masks over all slots.
         """
         present = np.zeros(len(self._line_keys), dtype=bool)
-        slots, u_matrices, w_angles = [], [], []
+        found, slots, u_matrices, w_angles = [], [], [], []
         u_obj, w_obj, line_keys = self._u_obj, self._w_obj, self._line_keys
         for slot in range(len(line_keys)) if which is None else which:
             u_key, w_key = line_keys[slot]
@@ -444,13 +453,18 @@ class LineReprojectionBatch:
                 W = values.atRot2(w_key)
             except RuntimeError:
                 continue
+            found.append(slot)
+            cached_u, cached_w = u_obj[slot], w_obj[slot]
+            if (cached_u is not None and U.equals(cached_u, 0.0)
+                    and W.equals(cached_w, 0.0)):
+                continue  # the slot's columns hold exactly this line
             u_obj[slot] = U
             w_obj[slot] = W
             slots.append(slot)
             u_matrices.append(U.matrix())
             w_angles.append(W.theta())
+        present[found] = True
         if slots:
-            present[slots] = True
             w_angles = np.array(w_angles)
             rows = np.concatenate((np.array(u_matrices).reshape(-1, 9), np.cos(w_angles)[:, None],
                                    np.sin(w_angles)[:, None]), axis=1)
