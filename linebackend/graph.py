@@ -31,7 +31,10 @@ factors are:
 
 Landmarks are created by :func:`linebackend.triangulation.triangulate_line` when a track passes
 its gates (the track's views at the current pose estimates); tracks that fail wait for more
-views and are retried whenever a new view arrives. Tracks that never pass are reported by
+views and are retried when they have grown by :attr:`GraphConfig.retry_growth`, and once more
+with all their views at the end of the log (:meth:`GraphBuilder.initialise_remaining`, at the
+converged poses in iSAM2 mode, with gates tightened by
+:attr:`GraphConfig.final_attempt_gate_scale`). Tracks that never pass are reported by
 :meth:`GraphBuilder.uninitialised_tracks`.
 """
 
@@ -127,6 +130,17 @@ class GraphConfig:
     )
     max_triangulation_views: int = 25
     retry_growth: float = 0.3
+    #: At the end of the log (:meth:`GraphBuilder.initialise_remaining`) retry every track that
+    #: grew since its last attempt, with all its views: the growth rule leaves a track that
+    #: stopped being observed up to 30 % short (measured, σ = 1 px, 60 frames, 10 seeds:
+    #: corridor coverage 10 % → 23 %, room 21 % → 25 %; see docs/backend.md).
+    final_attempt: bool = True
+    #: The uncertainty gates (direction σ, position σ ratio) of that last attempt, times the
+    #: normal ones: a line admitted at the end gets no later views, so it keeps its initial
+    #: uncertainty while an online line's shrinks. Measured: 1.0 made the median line angle of
+    #: the room at σ = 2 px 33 % worse (the added lines sit at the 2° gate); 0.75 kept only a
+    #: third of the room's gain.
+    final_attempt_gate_scale: float = 0.85
 
 
 @dataclass(eq=False)
@@ -449,13 +463,48 @@ class GraphBuilder:
                 new_landmarks.append(track.line_id)
         return GraphIncrement(records=records, values=values, new_landmarks=new_landmarks)
 
+    def initialise_remaining(self, estimate: gtsam.Values | None = None) -> GraphIncrement:
+        """Retry, with all their views, the tracks that grew since their last attempt.
+
+        Called once at the end of the log (poses, T_world_camera, from ``estimate``, else the
+        initial guesses): the growth rule of :meth:`add_frame` leaves a track that stopped
+        being observed up to ``retry_growth`` short of its views. The uncertainty gates are
+        scaled by :attr:`GraphConfig.final_attempt_gate_scale`; nothing is tried when
+        :attr:`GraphConfig.final_attempt` is off. Returns the new landmarks' factors and values.
+        """
+        records: list[int] = []
+        values = gtsam.Values()
+        new_landmarks = []
+        scale = self.config.final_attempt_gate_scale
+        gates = dataclasses.replace(
+            self._triangulation,
+            max_direction_sigma_deg=scale * self._triangulation.max_direction_sigma_deg,
+            max_position_sigma_ratio=scale * self._triangulation.max_position_sigma_ratio,
+        )
+        if self.config.final_attempt:
+            for track in self.tracks.values():
+                n = len(track.frames)
+                if (
+                    track.initialised
+                    or track.dropped
+                    or n < self.config.triangulation.min_views
+                    or n <= track.last_attempt_views
+                ):
+                    continue
+                track.last_attempt_views = n
+                records.extend(self._try_initialise(track, -1, None, estimate, values, gates))
+                if track.initialised:
+                    new_landmarks.append(track.line_id)
+        return GraphIncrement(records=records, values=values, new_landmarks=new_landmarks)
+
     def _try_initialise(
         self,
         track: Track,
         current_frame: int,
-        current_pose: gtsam.Pose3,
+        current_pose: gtsam.Pose3 | None,
         estimate: gtsam.Values | None,
         values: gtsam.Values,
+        gates: TriangulationConfig | None = None,
     ) -> list[int]:
         n = len(track.frames)
         views = np.arange(n)
@@ -472,7 +521,9 @@ class GraphBuilder:
         rotations = np.array([p.rotation().matrix() for p in poses])
         centres = np.array([np.asarray(p.translation()) for p in poses])
         segments = np.array([track.segments_px[i] for i in views])
-        result = triangulate_line(self.K, rotations, centres, segments, self._triangulation)
+        result = triangulate_line(
+            self.K, rotations, centres, segments, self._triangulation if gates is None else gates
+        )
         track.last_status = result.status
         if not result.ok:
             return []

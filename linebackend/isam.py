@@ -24,10 +24,12 @@ this update are dropped; if that does not help, the pose gets a weak prior, the 
 at its current estimate), and a fresh ISAM2 is rebuilt from all remaining active factors at the
 last estimate, so nothing else is lost.
 
-At the end (:meth:`IsamRunner.finish`) the removals are applied and the estimate is polished
-by ``final_relinearizations`` full relinearisations (each a fresh ISAM2 built at the current
-estimate, i.e. one Gauss–Newton step on the whole graph), because iSAM2 only relinearises
-variables whose update exceeds ``relinearize_threshold``.
+At the end (:meth:`IsamRunner.finish`) the removals are applied and the estimate is converged
+by Levenberg–Marquardt on the whole graph (then a few Gauss–Newton steps), because iSAM2 only
+relinearises variables whose update exceeds ``relinearize_threshold``; after the first
+convergence the tracks that grew since their last attempt are triangulated once more at the
+converged poses (:meth:`~linebackend.graph.GraphBuilder.initialise_remaining`) and join the
+next round of convergence and gating.
 """
 
 from __future__ import annotations
@@ -216,25 +218,38 @@ class IsamRunner:
     def finish(self) -> None:
         """Converge, gate strictly, re-converge (see the module docstring).
 
-        Each round: Gauss–Newton on the whole graph (fresh ISAM2 at the estimate) until the
-        largest tangent step is below ``final_step_tol`` or the cost stops decreasing, at most
-        ``final_relinearizations`` times; then the strict gate (``outlier_chi2``) with
-        readmission, on the converged estimate; stop when the gate changes nothing or after
-        ``final_gate_rounds`` gates.
+        Each round: Levenberg–Marquardt on the whole graph, then at most
+        ``final_gauss_newton_steps`` Gauss–Newton steps (:meth:`_converge`); then the strict
+        gate (``outlier_chi2``) with readmission, on the converged estimate; stop when the gate
+        changes nothing or after ``final_gate_rounds`` gates. After the first round's gate, the
+        last triangulation attempts (:meth:`_initialise_remaining`); their new lines make a
+        next round.
         """
         self._readmit_queued()
         self._pending_removals = []  # the rebuilds hold exactly the active factors
         self.estimate = self.isam.calculateEstimate()
         for round_index in range(self.config.final_gate_rounds + 1):
             self._converge()
-            if not self.config.outlier_gate or round_index == self.config.final_gate_rounds:
+            if round_index == self.config.final_gate_rounds:
                 break
             removed, readmitted = self.outliers_removed, self.readmitted
-            self._gate(None, readmit=True, threshold=self.config.outlier_chi2)
-            self._readmit_queued()
-            self._pending_removals = []
-            if self.outliers_removed == removed and self.readmitted == readmitted:
+            if self.config.outlier_gate:
+                self._gate(None, readmit=True, threshold=self.config.outlier_chi2)
+                self._readmit_queued()
+                self._pending_removals = []
+            # Last triangulation attempts at the converged poses; the next round converges and
+            # gates the new lines with the rest.
+            added = round_index == 0 and self._initialise_remaining()
+            if not added and self.outliers_removed == removed and self.readmitted == readmitted:
                 break
+
+    def _initialise_remaining(self) -> bool:
+        """Last triangulation attempts, at the converged poses; whether a landmark was added."""
+        increment = self.builder.initialise_remaining(self.estimate)
+        if not increment.new_landmarks:
+            return False
+        self.estimate.insert(increment.values)
+        return True
 
     def _readmit_queued(self) -> None:
         """Turn the queued readmissions into active factor records (picked up by a rebuild)."""

@@ -273,6 +273,7 @@ def refine_frames(
             estimate.insert(increment.values)
             if progress is not None:
                 progress(count, total)
+        estimate.insert(builder.initialise_remaining().values)
         stage["build_s"] = time.perf_counter() - t0
     if not builder.frames:
         raise InputError("the log has no frames")

@@ -52,6 +52,19 @@ from linebackend.geometry import orthonormal_from_plucker, plucker_D_orthonormal
 SEGMENT_DIM = 4
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` of (broadcast) 3-vectors along the last axis, the same arithmetic.
+
+    ``np.cross`` spends most of its time in axis handling (measured: a third of a
+    triangulation attempt); these are called thousands of times per log.
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def line_reprojection_errors(
     world_R_camera: np.ndarray,
     world_t_camera: np.ndarray,
@@ -155,7 +168,7 @@ def backprojection_planes(
     ones = np.ones(len(segments))
     a = np.column_stack([segments[:, 0], segments[:, 1], ones])
     b = np.column_stack([segments[:, 2], segments[:, 3], ones])
-    image_lines = np.cross(a, b)
+    image_lines = _cross(a, b)
     normals_camera = image_lines @ K  # (Kᵀ l)ᵀ = lᵀ K
     normals_world = np.einsum("nij,nj->ni", world_R_camera, normals_camera)
     norms = np.linalg.norm(normals_world, axis=1, keepdims=True)
@@ -186,7 +199,7 @@ def line_from_planes_svd(planes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     _, vecs = np.linalg.eigh(planes.T @ planes)
     a, b = vecs[:, 1], vecs[:, 0]
     d = a[3] * b[:3] - b[3] * a[:3]
-    m = np.cross(a[:3], b[:3])
+    m = _cross(a[:3], b[:3])
     norm = float(np.linalg.norm(d))
     if norm < 1e-12:
         return np.full(3, np.nan), np.full(3, np.nan)
@@ -200,7 +213,7 @@ def _conditioned_line(
     conditioned = planes.copy()
     conditioned[:, 3] = (planes[:, 3] + planes[:, :3] @ centre) / scale
     d, m_scaled = line_from_planes_svd(conditioned)
-    return d, scale * m_scaled + np.cross(centre, d)
+    return d, scale * m_scaled + _cross(centre, d)
 
 
 def reprojection_errors_px(
@@ -216,7 +229,7 @@ def reprojection_errors_px(
     The camera-frame moment is ``m_c = Rᵀ (m − t × d)``; the image line is ``l ∝ K⁻ᵀ m_c``.
     """
     segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
-    m_camera = np.einsum("nji,nj->ni", world_R_camera, m - np.cross(world_t_camera, d))
+    m_camera = np.einsum("nji,nj->ni", world_R_camera, m - _cross(world_t_camera, d))
     image_lines = np.linalg.solve(K.T, m_camera.T).T
     norms = np.maximum(np.linalg.norm(image_lines[:, :2], axis=1), 1e-300)
     e1 = image_lines[:, 0] * segments[:, 0] + image_lines[:, 1] * segments[:, 1] + image_lines[:, 2]
@@ -239,7 +252,7 @@ def endpoint_points_on_line(
     """
     segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
     n = len(segments)
-    p0 = np.cross(d, m)
+    p0 = _cross(d, m)
     K_inv = np.linalg.inv(K)  # noqa: N806
     lambdas = np.empty((n, 2))
     depths = np.empty((n, 2))
@@ -285,7 +298,7 @@ def line_errors_and_jacobian(
     K_inv = np.linalg.inv(K)  # noqa: N806
     t = np.asarray(world_t_camera, dtype=float)
     Rt = np.transpose(world_R_camera, (0, 2, 1))  # noqa: N806 - camera_R_world
-    m_c = np.einsum("nij,nj->ni", Rt, m - np.cross(t, d))
+    m_c = np.einsum("nij,nj->ni", Rt, m - _cross(t, d))
     lines = m_c @ K_inv  # rows of (K⁻ᵀ m_c)ᵀ
     rho = np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-300)
     x = np.empty((n, 2, 3))
@@ -336,7 +349,7 @@ def refine_line(
     segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
     origin = centres.mean(axis=0)
     local = centres - origin
-    rot_u, w = orthonormal_from_plucker(d, np.asarray(m) - np.cross(origin, d), klein_tol=1e-6)
+    rot_u, w = orthonormal_from_plucker(d, np.asarray(m) - _cross(origin, d), klein_tol=1e-6)
     phi = math.atan2(w[1], w[0])
 
     def evaluate(rot_u, phi):
@@ -367,7 +380,7 @@ def refine_line(
     if norm < 1e-12:
         return np.asarray(d, float), np.asarray(m, float)
     d_out, m_local = d_out / norm, m_local / norm
-    return d_out, m_local + np.cross(origin, d_out)
+    return d_out, m_local + _cross(origin, d_out)
 
 
 def triangulate_line(
@@ -463,7 +476,7 @@ def triangulate_line(
     )
     if not np.all(np.isfinite(depths)) or depths.min() < config.min_depth_m:
         return result(TriangulationStatus.NEGATIVE_DEPTH, d, m, angle)
-    p0 = np.cross(d, m)
+    p0 = _cross(d, m)
     extent = np.array([p0 + lambdas.min() * d, p0 + lambdas.max() * d])
     return result(TriangulationStatus.OK, d, m, angle, extent)
 
@@ -505,7 +518,7 @@ def line_uncertainty(
     centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
     segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
     origin = centres.mean(axis=0)
-    moment = np.asarray(m, dtype=float) - np.cross(origin, d)
+    moment = np.asarray(m, dtype=float) - _cross(origin, d)
     rot_u, w = orthonormal_from_plucker(d, moment, klein_tol=1e-6)
     _, jac = line_errors_and_jacobian(K, rotations, centres - origin, segments, rot_u, w)
     jac = jac.reshape(-1, 4)

@@ -144,6 +144,32 @@ def test_log_without_odometry_uses_pose_priors():
     assert math.isfinite(rep.ate_rmse_m) and rep.ate_rmse_m < 0.2
 
 
+def test_tracks_short_of_their_views_get_a_last_attempt_at_the_end():
+    # Forward motion in the corridor: the 30 % growth rule leaves many tracks last tried with
+    # fewer views than they end with; the attempt at the end (converged poses, all views)
+    # turns some into landmarks, gated and optimised with the rest.
+    from linebackend.factors.keys import line_u_key
+    from linebackend.graph import GraphConfig
+
+    log = simulate("corridor", frames=30, seed=0, config=ObservationConfig())
+    runs = {}
+    for final in (False, True):
+        builder = GraphBuilder(log.header, GraphConfig(final_attempt=final))
+        runner = IsamRunner(builder)
+        for frame in log.frames:
+            runner.step(frame)
+        runner.finish()
+        runs[final] = builder
+        late = [j for j in builder.landmarks() if builder.tracks[j].initialised_at_frame == -1]
+        assert bool(late) == final
+        for j in late:  # in the final estimate, with all their views as factors or gated
+            assert runner.estimate.exists(line_u_key(j))
+            track = builder.tracks[j]
+            assert track.last_attempt_views == len(track.frames)
+            assert track.active_count() >= 3
+    assert len(runs[True].landmarks()) > len(runs[False].landmarks())
+
+
 def test_indeterminant_system_is_recovered_by_dropping_the_landmark():
     # Gates off: a single-view "landmark" is underdetermined and makes iSAM2 throw.
     log = simulate("room", frames=8, seed=3, config=ObservationConfig())
