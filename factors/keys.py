@@ -40,3 +40,27 @@ def line_u_key(line_id: int) -> int:
 def line_w_key(line_id: int) -> int:
     """Key of the ``gtsam.Rot2`` W of line ``line_id``."""
     return gtsam.symbol(LINE_W_SYMBOL, _index(line_id, "line id"))
+
+
+def copy_value(values: gtsam.Values, key: int, source: gtsam.Values) -> None:
+    """Insert into ``values`` the value of ``key`` in ``source``, typed by the key's symbol.
+
+    ``x``: ``gtsam.Pose3`` (T_world_camera), ``u``: ``gtsam.Rot3``, ``w``: ``gtsam.Rot2``.
+    """
+    symbol = chr(gtsam.Symbol(key).chr())
+    if symbol == POSE_SYMBOL:
+        values.insert(key, source.atPose3(key))
+    elif symbol == LINE_U_SYMBOL:
+        values.insert(key, source.atRot3(key))
+    elif symbol == LINE_W_SYMBOL:
+        values.insert(key, source.atRot2(key))
+    else:
+        raise ValueError(f"key {gtsam.DefaultKeyFormatter(key)} is not of the key scheme")
+
+
+def values_subset(source: gtsam.Values, keys) -> gtsam.Values:
+    """Return a new ``gtsam.Values`` holding the values of ``keys`` (key scheme) from ``source``."""
+    values = gtsam.Values()
+    for key in keys:
+        copy_value(values, key, source)
+    return values

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from linebackend.factors.keys import line_u_key, line_w_key, pose_key
+from linebackend.factors.keys import line_u_key, line_w_key, pose_key, values_subset
 from linebackend.graph import CHI2_2DOF, POSE_DOF, FactorKind, GraphBuilder, ObservationState
 from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt
 
@@ -70,19 +70,6 @@ def active_graph(builder: GraphBuilder) -> gtsam.NonlinearFactorGraph:
     for index in builder.active_records():
         graph.add(builder.records[index].factor)
     return graph
-
-
-def _restrict(values: gtsam.Values, keys) -> gtsam.Values:
-    out = gtsam.Values()
-    for key in keys:
-        symbol = chr(gtsam.Symbol(key).chr())
-        if symbol == "x":
-            out.insert(key, values.atPose3(key))
-        elif symbol == "u":
-            out.insert(key, values.atRot3(key))
-        else:
-            out.insert(key, values.atRot2(key))
-    return out
 
 
 def _optimise(graph, initial, config, costs, on_iteration=None):
@@ -157,7 +144,7 @@ def run_batch(
     initial_error = None
     for round_index in range(config.outlier_rounds + 1):
         graph = active_graph(builder)
-        values = _restrict(estimate, graph.keyVector())
+        values = values_subset(estimate, graph.keyVector())
         if config.fix_poses:
             noise = gtsam.noiseModel.Isotropic.Sigma(POSE_DOF, config.fixed_pose_sigma)
             for f in builder.frames:

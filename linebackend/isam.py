@@ -43,9 +43,9 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from linebackend.factors.keys import line_u_key, line_w_key
+from linebackend.factors.keys import copy_value, line_u_key, line_w_key, values_subset
 from linebackend.graph import CHI2_2DOF, FactorKind, GraphBuilder, ObservationState
-from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt
+from linebackend.levenberg_marquardt import LMParams, is_indeterminant, levenberg_marquardt
 from linebackend.types import Frame
 
 #: Fraction of the variables above which iSAM2 relinearises everything (GTSAM's rule).
@@ -134,22 +134,6 @@ def new_isam2(params: gtsam.ISAM2Params) -> tuple[gtsam.ISAM2, gtsam.Values]:
     """
     isam = gtsam.ISAM2(params)
     return isam, isam.getLinearizationPoint()
-
-
-def _insert_like(values: gtsam.Values, key: int, source: gtsam.Values) -> None:
-    """Copy the value of ``key`` (a pose, U or W by its symbol) from ``source``."""
-    symbol = gtsam.Symbol(key).chr()
-    if symbol == ord("x"):
-        values.insert(key, source.atPose3(key))
-    elif symbol == ord("u"):
-        values.insert(key, source.atRot3(key))
-    else:
-        values.insert(key, source.atRot2(key))
-
-
-def _is_indeterminant(exc: BaseException) -> bool:
-    text = str(exc)
-    return "Indeterminate linear system" in text or "Indeterminant" in text
 
 
 class IsamRunner:
@@ -269,9 +253,7 @@ class IsamRunner:
         iterations; the ISAM2 is then rebuilt at the optimum so later updates continue there.
         """
         graph = self._active_graph()
-        values = gtsam.Values()
-        for key in graph.keyVector():
-            _insert_like(values, key, self.estimate)
+        values = values_subset(self.estimate, graph.keyVector())
         params = LMParams(
             max_iterations=self.config.final_relinearizations,
             relative_error_tol=self.config.final_relative_tol,
@@ -281,7 +263,7 @@ class IsamRunner:
         try:
             lm = levenberg_marquardt(graph, values, params)
         except RuntimeError as exc:
-            if not _is_indeterminant(exc):
+            if not is_indeterminant(exc):
                 raise
             self._recover(exc, gtsam.Values(), [])
             self.estimate = self.isam.calculateEstimate()
@@ -311,7 +293,7 @@ class IsamRunner:
         try:
             return self._rebuild(estimate)
         except RuntimeError as exc:
-            if not _is_indeterminant(exc):
+            if not is_indeterminant(exc):
                 raise
             self.estimate = estimate
             self._recover(exc, gtsam.Values(), [])
@@ -328,7 +310,7 @@ class IsamRunner:
         try:
             result = self.isam.update(graph, values, removals)
         except RuntimeError as exc:
-            if not _is_indeterminant(exc):
+            if not is_indeterminant(exc):
                 raise
             self._recover(exc, values, new_landmarks)
             return None
@@ -347,17 +329,7 @@ class IsamRunner:
         graph = gtsam.NonlinearFactorGraph()
         for index in active:
             graph.add(self.builder.records[index].factor)
-        keys = set(graph.keyVector())
-        values = gtsam.Values()
-        for key in keys:
-            values.insert(
-                key,
-                estimate.atPose3(key)
-                if gtsam.Symbol(key).chr() == ord("x")
-                else estimate.atRot3(key)
-                if gtsam.Symbol(key).chr() == ord("u")
-                else estimate.atRot2(key),
-            )
+        values = values_subset(estimate, set(graph.keyVector()))
         self.isam, self._linearization_point = new_isam2(isam2_params(self.config, self._stiff))
         result = self.isam.update(graph, values)
         self._assign(active, result)
@@ -368,14 +340,7 @@ class IsamRunner:
         estimate = gtsam.Values(self.estimate)
         for key in new_values.keys():
             if not estimate.exists(key):
-                estimate.insert(
-                    key,
-                    new_values.atPose3(key)
-                    if gtsam.Symbol(key).chr() == ord("x")
-                    else new_values.atRot3(key)
-                    if gtsam.Symbol(key).chr() == ord("u")
-                    else new_values.atRot2(key),
-                )
+                copy_value(estimate, key, new_values)
         for _attempt in range(4):
             match = _SYMBOL.search(str(exc))
             victims: list[int] = []
@@ -405,7 +370,7 @@ class IsamRunner:
                 self._rebuild(estimate)
                 return
             except RuntimeError as again:
-                if not _is_indeterminant(again):
+                if not is_indeterminant(again):
                     raise
                 exc = again
         raise RuntimeError(f"iSAM2 could not recover from: {exc}")

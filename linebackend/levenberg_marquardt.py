@@ -55,7 +55,8 @@ class LMResult:
     stop: str = "converged"
 
 
-def _is_indeterminant(exc: BaseException) -> bool:
+def is_indeterminant(exc: BaseException) -> bool:
+    """Whether ``exc`` is GTSAM's ``IndeterminantLinearSystemException`` (a ``RuntimeError``)."""
     text = str(exc)
     return "Indeterminate linear system" in text or "Indeterminant" in text
 
@@ -101,22 +102,26 @@ def levenberg_marquardt(
         return result
     lam = params.lambda_initial
     keys = list(values.keys())
+    start_zero = values.zeroVectors()
+    units = {dim: gtsam.noiseModel.Unit.Create(dim)
+             for dim in {start_zero.at(key).shape[0] for key in keys}}
     while result.iterations < params.max_iterations:
         linear = graph.linearize(values)
         zero = values.zeroVectors()
-        diagonals = _damping_diagonals(linear, keys, zero, params)
+        # Per variable: sqrt(D), and the constant parts of its damping factor.
+        damping = [(key, np.sqrt(d), np.zeros(d.shape[0]), units[d.shape[0]])
+                   for key, d in _damping_diagonals(linear, keys, zero, params)]
         linear_error_at_zero = float(linear.error(zero))
         while True:
             damped = gtsam.GaussianFactorGraph()
             damped.push_back(linear)
-            for key, d in diagonals:
-                dim = d.shape[0]
-                damped.add(gtsam.JacobianFactor(key, np.diag(np.sqrt(lam * d)), np.zeros(dim),
-                                                gtsam.noiseModel.Unit.Create(dim)))
+            root_lambda = np.sqrt(lam)
+            for key, root_d, zeros, unit in damping:
+                damped.add(gtsam.JacobianFactor(key, np.diag(root_lambda * root_d), zeros, unit))
             try:
                 delta = damped.optimize()
             except RuntimeError as exc:
-                if not _is_indeterminant(exc):
+                if not is_indeterminant(exc):
                     raise
                 delta = None
             if delta is not None:

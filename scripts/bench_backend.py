@@ -28,7 +28,7 @@ import gtsam
 import numpy as np
 
 from linebackend.datasets.synthetic import ObservationConfig, simulate
-from linebackend.factors.keys import line_u_key, line_w_key, pose_key
+from linebackend.factors.keys import copy_value, line_u_key, line_w_key, pose_key
 from linebackend.factors.line_reprojection import LineReprojectionBatch
 from linebackend.graph import FactorKind, GraphBuilder
 from linebackend.isam import FULL_RELINEARISATION_FRACTION, IsamConfig, IsamRunner, isam2_params
@@ -173,12 +173,12 @@ def main() -> None:
                     jacobian = copy.linearize(at_insertion)
                     lin = gtsam.Values()
                     for key in (x, u_key, w_key):
-                        _copy_value(lin, key, at_insertion)
+                        copy_value(lin, key, at_insertion)
                     factors["floor_line_rot3_rot2"].append(
                         gtsam.LinearContainerFactor(jacobian, lin))
                     if new_point:
                         for key in (u_key, w_key):
-                            _copy_value(values["floor_line_rot3_rot2"], key, at_insertion)
+                            copy_value(values["floor_line_rot3_rot2"], key, at_insertion)
                     a, b = jacobian.getA(), jacobian.getb()
                     merged = gtsam.JacobianFactor(x, a[:, :6], point_key, a[:, 6:10], b, unit)
                     lin4 = gtsam.Values()
@@ -255,13 +255,6 @@ def main() -> None:
     else:
         for key, value in report.items():
             print(f"{key:40s} {value}")
-
-
-def _copy_value(values: gtsam.Values, key: int, source: gtsam.Values) -> None:
-    """Insert ``key`` (a pose, U or W, by its symbol) from ``source``."""
-    symbol = chr(gtsam.Symbol(key).chr())
-    value = {"x": source.atPose3, "u": source.atRot3, "w": source.atRot2}[symbol](key)
-    values.insert(key, value)
 
 
 if __name__ == "__main__":
