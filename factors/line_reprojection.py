@@ -141,6 +141,9 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 POSE_ROWS = 12  # world_R_camera row-major (9), world_t_camera (3)
 LINE_ROWS = 11  # U row-major (9), cos and sin of W (2)
 MEASUREMENT_ROWS = 8  # fx, fy, cx, cy, u_start, v_start, u_end, v_end
+#: Per-factor constants of the kernel (:func:`measurement_constants`): x'_k = K_Lᵀ·x_k for the
+#: start and end point, component-major (3 × 2), then fy² and fx².
+CONSTANT_ROWS = 8
 
 
 class _GrowingColumns:
@@ -164,6 +167,22 @@ class _GrowingColumns:
     @property
     def view(self) -> np.ndarray:
         return self._data[:, : self.size]
+
+
+def measurement_constants(measurements: np.ndarray) -> np.ndarray:
+    """Kernel constants ``(8, n)`` from measurements ``(8, n)``: fx, fy, cx, cy, u_s, v_s, u_e, v_e.
+
+    With the line intrinsic matrix K_L, ``x_k · (K_L m_c) = (K_Lᵀ x_k) · m_c`` and
+    ``K_Lᵀ x_k = (fy·(u_k − cx), fx·(v_k − cy), fx·fy)``; ``ρ² = fy²·m_c1² + fx²·m_c2²``.
+    """
+    fx, fy, cx, cy = measurements[:4]
+    constants = np.empty((CONSTANT_ROWS, measurements.shape[1]))
+    constants[0:2] = fy * (measurements[4::2] - cx)
+    constants[2:4] = fx * (measurements[5::2] - cy)
+    constants[4:6] = fx * fy
+    constants[6] = fy * fy
+    constants[7] = fx * fx
+    return constants
 
 
 def line_reprojection_errors(
@@ -192,62 +211,75 @@ def line_reprojection_errors(
         ``(n, 2)`` errors; ``(n, 2, 6)``, ``(n, 2, 3)``, ``(n, 2, 1)`` Jacobians (``None`` unless
         ``with_jacobians``) in GTSAM's tangent orders; ``(n,)`` bool mask of collapsed images.
     """
-    # Component-major throughout ((3, n), (3, 3, n)): numpy is fast on long inner axes.
-    R = poses[:9].reshape(3, 3, -1)  # R[i, j]: row i, column j
-    world_t_camera = poses[9:12]
-    Uw = lines[:9].reshape(3, 3, -1)
+    return _errors(poses, lines, measurement_constants(measurements), with_jacobians,
+                   degenerate_residual_px, degeneracy_tol)
+
+
+def _errors(poses, lines, constants, with_jacobians, degenerate_residual_px, degeneracy_tol):
+    """:func:`line_reprojection_errors` on :func:`measurement_constants` (see the module doc).
+
+    Written for few columns (an incremental update brings a few dozen): numpy's cost per call
+    dominates there, so the count of array operations is what is kept small. Notation: B_k =
+    ∂e_k/∂m_c (k = start, end), u_jc = Rᵀ u_j, τ = Rᵀ t, q_k = B_k × τ; the θ and φ Jacobians
+    use B_k · (τ × u) = q_k · u.
+    """
+    n = poses.shape[1]
+    R = poses[:9].reshape(3, 3, n)  # R[i, j]: row i, column j
+    U = lines[:9].reshape(3, 3, n)  # U[i, j]: component i of column u_j
     c, s = lines[9], lines[10]
-    # Columns of U and the camera centre expressed in the camera's axes (Rᵀ·).
-    # Uc[k] = Rᵀ u_k; the error needs u1 and u2 only, the Jacobians u3 too
-    Uc = np.einsum("jin,jkn->kin", R, Uw if with_jacobians else Uw[:, :2])
-    tau = np.einsum("jin,jn->in", R, world_t_camera)
-    u1c, u2c = Uc[0], Uc[1]
-    tau_x_uc = _cross(tau[:, None, :], Uc.transpose(1, 0, 2))  # [:, k] = τ × u_kc
-    tau_x_u2c = tau_x_uc[:, 1]
-    m_c = c * u1c - s * tau_x_u2c
-    d_c = s * u2c
-
-    fx, fy, cx, cy = measurements[:4]
-    l1 = fy * m_c[0]
-    l2 = fx * m_c[1]
-    l3 = fx * fy * m_c[2] - fy * cx * m_c[0] - fx * cy * m_c[1]
-
-    rho_n = np.sqrt(m_c[0] * m_c[0] + m_c[1] * m_c[1])
-    scale = np.maximum(np.sqrt(np.einsum("in,in->n", m_c, m_c)),
-                       np.sqrt(np.einsum("in,in->n", d_c, d_c)))
-    degenerate = ~(rho_n > degeneracy_tol * scale)  # also catches NaN
-    rho = np.where(degenerate, 1.0, np.sqrt(l1 * l1 + l2 * l2))
-    inv_rho = 1.0 / rho
-
-    xs = measurements[4::2]  # (2, n): u of start, end
-    ys = measurements[5::2]
-    e = (xs * l1 + ys * l2 + l3) * inv_rho
-    e[:, degenerate] = degenerate_residual_px
+    # V[j] = Rᵀ·(u_1, u_2[, u_3], t)[j], (3, n) each; the error needs u_1 and u_2 only
+    V = np.einsum("jin,jkn->kin", R,
+                  np.concatenate((U if with_jacobians else U[:, :2], poses[9:12, None]), axis=1))
+    u2c, tau = V[1], V[-1]
+    m_c = c * V[0] - s * _cross(tau, u2c)
+    m0, m1, m2 = m_c
+    a = constants[6] * m0  # ρ·∂ρ/∂m_c = (fy²·m0, fx²·m1, 0)
+    b = constants[7] * m1
+    # Collapse: sqrt(m0² + m1²) <= tol·max(|m_c|, |d_c|), with |d_c| = |s| (u_2 is a unit vector)
+    n2 = m0 * m0 + m1 * m1
+    degenerate = ~(n2 > (degeneracy_tol * degeneracy_tol) * np.maximum(n2 + m2 * m2, s * s))
+    any_degenerate = bool(degenerate.any())
+    rho2 = a * m0 + b * m1
+    if any_degenerate:
+        rho2[degenerate] = 1.0
+    inv_rho = 1.0 / np.sqrt(rho2)
+    xp = constants[:6].reshape(3, 2, n)  # xp[i, k]: component i of K_Lᵀ·x_k
+    e = (xp[0] * m0 + xp[1] * m1 + xp[2] * m2) * inv_rho  # (2, n)
+    if any_degenerate:
+        e[:, degenerate] = degenerate_residual_px
     if not with_jacobians:
         return e.T, None, None, None, degenerate
 
-    # B = ∂e/∂m_c = ∂e/∂l · K_L, B[k] the row of endpoint k.
-    a1 = (xs - e * (l1 * inv_rho)) * inv_rho
-    a2 = (ys - e * (l2 * inv_rho)) * inv_rho
-    B = np.empty((RESIDUAL_DIM, 3, len(c)))
-    B[:, 0] = fy * (a1 - cx * inv_rho)
-    B[:, 1] = fx * (a2 - cy * inv_rho)
-    B[:, 2] = fx * fy * inv_rho
-
-    # Rows B[k]·[m_c]× and B[k]·[d_c]× (row-wise b × m_c, b × d_c), both endpoints at once:
-    # cross of (3, k, 1, n) with (3, 1, [m_c, d_c], n), then (n, k, [m_c | d_c] × 3).
-    rows = _cross(B.transpose(1, 0, 2)[:, :, None, :], np.stack((m_c, d_c), axis=1)[:, None])
-    e_D_pose = rows.transpose(3, 1, 2, 0).reshape(len(c), RESIDUAL_DIM, POSE_DOF)
-    u3c = Uc[2]
-    dm_D_theta = np.stack((-s * tau_x_uc[:, 2],  # columns ∂m_c/∂θ1, ∂θ2, ∂θ3
-                           -c * u3c,
-                           c * u2c + s * tau_x_uc[:, 0]), axis=1)
-    dm_D_phi = -s * u1c - c * tau_x_u2c
-    e_D_U = np.einsum("kin,ijn->nkj", B, dm_D_theta)
-    e_D_W = np.einsum("kin,in->nk", B, dm_D_phi)[:, :, None]
-    e_D_pose[degenerate] = 0.0
-    e_D_U[degenerate] = 0.0
-    e_D_W[degenerate] = 0.0
+    # B_k = (xp_k − e_k·(a, b, 0)/ρ) / ρ
+    e_over_rho = e * inv_rho
+    B = np.empty((3, RESIDUAL_DIM, n))
+    B[0] = (xp[0] - e_over_rho * a) * inv_rho
+    B[1] = (xp[1] - e_over_rho * b) * inv_rho
+    B[2] = xp[2] * inv_rho
+    # X[:, k, j] = B_k × (m_c, d_c, τ)[j]: rows B_k·[m_c]×, B_k·[d_c]× of e_D_pose, and q_k
+    w0, w1, w2 = np.stack((m_c, s * u2c, tau), axis=1)
+    b0, b1, b2 = B[0][:, None], B[1][:, None], B[2][:, None]
+    X = np.empty((3, RESIDUAL_DIM, 3, n))
+    X[0] = b1 * w2 - b2 * w1
+    X[1] = b2 * w0 - b0 * w2
+    X[2] = b0 * w1 - b1 * w0
+    e_D_pose = X[:, :, :2].transpose(3, 1, 2, 0).reshape(n, RESIDUAL_DIM, POSE_DOF)
+    # D[p, j] = P_p · u_jc for P = (B_start, B_end, q_start, q_end)
+    P = np.concatenate((B, X[:, :, 2]), axis=1)
+    Vt = V[:3].transpose(1, 0, 2)  # Vt[i, j]: component i of u_jc
+    D = P[0][:, None] * Vt[0] + P[1][:, None] * Vt[1] + P[2][:, None] * Vt[2]
+    # ∂m_c/∂θ = [−s·τ×u3c, −c·u3c, c·u2c + s·τ×u1c], ∂m_c/∂φ = −s·u1c − c·τ×u2c
+    J = np.empty((ROT3_DOF + ROT2_DOF, RESIDUAL_DIM, n))
+    J[0] = -s * D[2:, 2]
+    J[1] = -c * D[:2, 2]
+    J[2] = c * D[:2, 1] + s * D[2:, 0]
+    J[3] = -(s * D[:2, 0] + c * D[2:, 1])
+    J = J.transpose(2, 1, 0)  # (n, 2, 4)
+    e_D_U, e_D_W = J[:, :, :ROT3_DOF], J[:, :, ROT3_DOF:]
+    if any_degenerate:
+        e_D_pose[degenerate] = 0.0
+        e_D_U[degenerate] = 0.0
+        e_D_W[degenerate] = 0.0
     return e.T, e_D_pose, e_D_U, e_D_W, degenerate
 
 
@@ -300,7 +332,11 @@ class LineReprojectionBatch:
         # Factors.
         self._f_pose = _GrowingArray((), dtype=np.int64)
         self._f_line = _GrowingArray((), dtype=np.int64)
-        self._f_measurements = _GrowingColumns(MEASUREMENT_ROWS)
+        # The same slots as Python lists: the fresh path works on a few dozen factors, where
+        # list lookups cost less than numpy calls.
+        self._f_pose_list: list[int] = []
+        self._f_line_list: list[int] = []
+        self._f_constants = _GrowingColumns(CONSTANT_ROWS)
         self._f_active = _GrowingArray((), dtype=np.bool_)
         self._level = bytearray()  # per factor: _STALE, _ERROR or _JACOBIANS
         self._fresh_flag = bytearray()  # per factor: 1 until first computed with Jacobians
@@ -353,7 +389,10 @@ class LineReprojectionBatch:
             self._line_columns.append(np.nan)
         index = self._f_pose.append(pose_slot)
         self._f_line.append(line_slot)
-        self._f_measurements.append((fx, fy, cx, cy, *start, *end))
+        self._f_pose_list.append(pose_slot)
+        self._f_line_list.append(line_slot)
+        self._f_constants.append(measurement_constants(
+            np.array((fx, fy, cx, cy, *start, *end))[:, None])[:, 0])
         self._f_active.append(True)
         self._level.append(_STALE)
         self._fresh_flag.append(1)
@@ -444,7 +483,7 @@ class LineReprojectionBatch:
         Returns (present, changed) masks over all slots.
         """
         present = np.zeros(len(self._line_keys), dtype=bool)
-        found, slots, u_matrices, w_angles = [], [], [], []
+        found, slots, u_matrices, cos_sin = [], [], [], []
         u_obj, w_obj, line_keys = self._u_obj, self._w_obj, self._line_keys
         for slot in range(len(line_keys)) if which is None else which:
             u_key, w_key = line_keys[slot]
@@ -462,12 +501,10 @@ class LineReprojectionBatch:
             w_obj[slot] = W
             slots.append(slot)
             u_matrices.append(U.matrix())
-            w_angles.append(W.theta())
+            cos_sin.append((W.c(), W.s()))
         present[found] = True
         if slots:
-            w_angles = np.array(w_angles)
-            rows = np.concatenate((np.array(u_matrices).reshape(-1, 9), np.cos(w_angles)[:, None],
-                                   np.sin(w_angles)[:, None]), axis=1)
+            rows = np.concatenate((np.array(u_matrices).reshape(-1, 9), np.array(cos_sin)), axis=1)
         else:
             rows = np.empty((0, LINE_ROWS))
         return present, self._store_changed(self._line_columns.view, present, slots, rows)
@@ -517,26 +554,84 @@ class LineReprojectionBatch:
             self._drop_computed_fresh()
 
     def _refresh_fresh(self, values: gtsam.Values, need: int, caller: int) -> None:
-        """Read the variables of the fresh factors only and compute those factors."""
+        """Read the variables of the fresh factors only and compute those factors.
+
+        Plain Python bookkeeping: an incremental update brings a few dozen fresh factors, and at
+        that size each numpy call costs more than the work it does.
+        """
         self._f_active.view[caller] = True
-        fresh = np.asarray(self._fresh, dtype=np.int64)
-        f_pose, f_line = self._f_pose.view, self._f_line.view
-        pose_slots, line_slots = np.unique(f_pose[fresh]), np.unique(f_line[fresh])
-        # Slots read before (not NaN) whose value changes: factors computed there go stale.
-        pose_known = ~np.isnan(self._pose_columns.view[0, pose_slots])
-        line_known = ~np.isnan(self._line_columns.view[0, line_slots])
-        pose_present, pose_changed = self._read_poses(values, pose_slots.tolist())
-        line_present, line_changed = self._read_lines(values, line_slots.tolist())
-        level = np.frombuffer(self._level, dtype=np.int8)  # a view: released on return
-        if pose_changed[pose_slots[pose_known]].any() or line_changed[line_slots[line_known]].any():
-            level[pose_changed[f_pose] | line_changed[f_line]] = _STALE
-        todo = fresh[(level[fresh] < need) & self._f_active.view[fresh]
-                     & pose_present[f_pose[fresh]] & line_present[f_line[fresh]]]
-        del level
-        if len(todo):
-            self._compute(todo, need)
+        level, flag = self._level, self._fresh_flag
+        f_pose, f_line = self._f_pose_list, self._f_line_list
+        fresh = [index for index in self._fresh if flag[index]]
+        poses_present, poses_changed = self._read_pose_slots(values, {f_pose[i] for i in fresh})
+        lines_present, lines_changed = self._read_line_slots(values, {f_line[i] for i in fresh})
+        if poses_changed or lines_changed:  # read before at other values: those factors go stale
+            stale = np.isin(self._f_pose.view, poses_changed) | np.isin(self._f_line.view,
+                                                                         lines_changed)
+            np.frombuffer(level, dtype=np.int8)[stale] = _STALE
+        todo = [i for i in fresh
+                if level[i] < need and f_pose[i] in poses_present and f_line[i] in lines_present]
+        if todo:
+            self._compute(np.array(todo, dtype=np.int64), need)
         if need == _JACOBIANS:
             self._drop_computed_fresh()
+
+    def _read_pose_slots(self, values: gtsam.Values, slots) -> tuple[set[int], list[int]]:
+        """Read the pose ``slots`` into the cache, one by one.
+
+        Returns the slots present in ``values`` and those read before whose value changed.
+        """
+        present, changed, read, matrices = set(), [], [], []
+        pose_obj, pose_keys = self._pose_obj, self._pose_keys
+        for slot in slots:
+            try:
+                world_T_camera = values.atPose3(pose_keys[slot])
+            except RuntimeError:  # absent from these values, or not a Pose3 there
+                continue
+            present.add(slot)
+            cached = pose_obj[slot]
+            if cached is not None:
+                if world_T_camera.equals(cached, 0.0):
+                    continue  # the slot's column holds exactly this pose
+                changed.append(slot)
+            pose_obj[slot] = world_T_camera
+            read.append(slot)
+            matrices.append(world_T_camera.matrix())
+        if read:
+            columns = self._pose_columns.view
+            for slot, matrix in zip(read, matrices):
+                columns[:9, slot] = matrix[:3, :3].ravel()
+                columns[9:, slot] = matrix[:3, 3]
+        return present, changed
+
+    def _read_line_slots(self, values: gtsam.Values, slots) -> tuple[set[int], list[int]]:
+        """Read the line ``slots`` (U and W) into the cache, one by one; see _read_pose_slots."""
+        present, changed, read, matrices, cos_sin = set(), [], [], [], []
+        u_obj, w_obj, line_keys = self._u_obj, self._w_obj, self._line_keys
+        for slot in slots:
+            u_key, w_key = line_keys[slot]
+            try:
+                U = values.atRot3(u_key)
+                W = values.atRot2(w_key)
+            except RuntimeError:
+                continue
+            present.add(slot)
+            cached_u = u_obj[slot]
+            if cached_u is not None:
+                if U.equals(cached_u, 0.0) and W.equals(w_obj[slot], 0.0):
+                    continue
+                changed.append(slot)
+            u_obj[slot] = U
+            w_obj[slot] = W
+            read.append(slot)
+            matrices.append(U.matrix())
+            cos_sin.append((W.c(), W.s()))
+        if read:
+            columns = self._line_columns.view
+            for slot, matrix, cs in zip(read, matrices, cos_sin):
+                columns[:9, slot] = matrix.ravel()
+                columns[9:, slot] = cs
+        return present, changed
 
     def _drop_computed_fresh(self) -> None:
         """Unflag the fresh factors now computed with Jacobians."""
@@ -554,14 +649,12 @@ class LineReprojectionBatch:
         f_pose, f_line = self._f_pose.view, self._f_line.view
         level = np.frombuffer(self._level, dtype=np.int8)
         with_jacobians = need == _JACOBIANS
-        e, e_D_pose, e_D_U, e_D_W, degenerate = line_reprojection_errors(
+        e, e_D_pose, e_D_U, e_D_W, degenerate = _errors(
             # np.take keeps the gathered columns C-contiguous (fancy indexing would not)
             np.take(self._pose_columns.view, f_pose[todo], axis=1),
             np.take(self._line_columns.view, f_line[todo], axis=1),
-            np.ascontiguousarray(self._f_measurements.view[:, todo]),
-            with_jacobians=with_jacobians,
-            degenerate_residual_px=self.degenerate_residual_px,
-            degeneracy_tol=self.degeneracy_tol)
+            np.ascontiguousarray(self._f_constants.view[:, todo]),
+            with_jacobians, self.degenerate_residual_px, self.degeneracy_tol)
         self.degenerate_evaluations += int(np.count_nonzero(degenerate))
         if with_jacobians:
             self.jacobian_rows += len(e)
