@@ -8,7 +8,8 @@ traceback or exit signal) and compares every metric with the stored baseline.
 
 Baselines (``linebackend/baselines/<suite>.json``) are produced by the code and changed only by
 ``update_baselines=True`` (``linebackend regress --update-baselines``); the change is a diff of
-that file. Each metric has a one-sided tolerance (:data:`METRIC_TOLERANCES`): a regression is a
+that file. Each metric has a one-sided tolerance (:data:`METRIC_TOLERANCES`; wider for a few named
+cases, :data:`CASE_TOLERANCES`, each with its measured reason): a regression is a
 result *worse* than ``baseline`` by more than ``relative·|baseline| + absolute``; a better
 result passes (and is shown, so one can decide to move the baseline).
 """
@@ -69,6 +70,23 @@ METRIC_TOLERANCES: dict[str, Tolerance] = {
     "reprojection_rmse_px": Tolerance(Direction.LOWER_IS_BETTER, 0.25, 0.05),
     "lines_estimated_fraction": Tolerance(Direction.HIGHER_IS_BETTER, 0.05, 0.01),
 }
+
+#: Wider tolerances of single cases, each with the measurement behind it.
+#: corridor_noise_free: its line distance median is bimodal, 1.4-1.6 mm or 3.0-3.3 mm, flipped by
+#: relative perturbations of 1e-15 of the residuals (other BLAS builds, reordered floating point)
+#: while ATE and lines estimated stay equal to 6 digits: exact segments make the image factors
+#: stiff against the noisy odometry, and where the optimiser stops along the weak scale direction
+#: decides a knife-edge. The slack covers both modes.
+CASE_TOLERANCES: dict[str, dict[str, Tolerance]] = {
+    "corridor_noise_free": {
+        "line_dist_m_median": Tolerance(Direction.LOWER_IS_BETTER, 0.25, 3e-3),
+    },
+}
+
+
+def tolerance_of(case: str, metric: str) -> Tolerance:
+    """Return the tolerance of ``metric`` in ``case`` (:data:`CASE_TOLERANCES`, else default)."""
+    return CASE_TOLERANCES.get(case, {}).get(metric, METRIC_TOLERANCES[metric])
 
 
 class ObservationKind(Enum):
@@ -351,6 +369,9 @@ def write_baselines(path: Path, suite: str, results: Sequence[CaseResult]) -> No
         "suite": suite,
         "tolerances": {name: {"direction": t.direction.value, "relative": t.relative,
                               "absolute": t.absolute} for name, t in METRIC_TOLERANCES.items()},
+        "case_tolerances": {case: {name: {"direction": t.direction.value, "relative": t.relative,
+                                          "absolute": t.absolute} for name, t in wider.items()}
+                            for case, wider in CASE_TOLERANCES.items()},
         "cases": {r.case.name: {"case": r.case.to_json(),
                                 "metrics": {k: None if math.isnan(v) else v
                                             for k, v in r.metrics.items()}}
@@ -368,7 +389,8 @@ def compare(results: Sequence[CaseResult],
         if result.failed:
             continue
         stored = baselines.get(result.case.name, {})
-        for metric, tolerance in METRIC_TOLERANCES.items():
+        for metric in METRIC_TOLERANCES:
+            tolerance = tolerance_of(result.case.name, metric)
             value = result.metrics.get(metric, math.nan)
             baseline = stored.get(metric)
             regressed = baseline is not None and tolerance.regressed(value, float(baseline))

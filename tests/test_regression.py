@@ -71,6 +71,19 @@ def test_baselines_round_trip_and_detect_a_regression(tmp_path):
     assert set(json.loads(path.read_text())["tolerances"]) == set(METRIC_TOLERANCES)
 
 
+def test_a_case_tolerance_widens_that_case_and_metric_only():
+    """corridor_noise_free's line distance flips between 1.5 and 3.3 mm on 1e-15 perturbations:
+    3.3 mm against a 1.44 mm baseline passes there, fails in any other case and metric."""
+    baseline = {**GOOD, "line_dist_m_median": 0.00144, "ate_rmse_m": 0.00144}
+    worse = {**GOOD, "line_dist_m_median": 0.0033, "ate_rmse_m": 0.0033}
+    results = [CaseResult(RegressionCase(name), metrics=worse)
+               for name in ("corridor_noise_free", "room_noise_free")]
+    stored = {"corridor_noise_free": baseline, "room_noise_free": baseline}
+    flagged = [(c.case, c.metric) for c in compare(results, stored) if c.regressed]
+    assert flagged == [("corridor_noise_free", "ate_rmse_m"), ("room_noise_free", "ate_rmse_m"),
+                       ("room_noise_free", "line_dist_m_median")]
+
+
 def test_report_lists_crashes_and_draws_plots(tmp_path):
     pytest.importorskip("matplotlib")
     cases = [RegressionCase("room_pixel_sigma=0.5", seed=0),
