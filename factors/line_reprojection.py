@@ -58,10 +58,17 @@ incremental update that only adds factors. So a factor never linearised yet (*fr
 that finds the cache stale refreshes only the fresh factors: it reads just their variables and
 computes them in one pass (when such a read changes a variable other factors were computed at,
 those are marked stale). Any other stale factor triggers the full refresh above.
+
+Even the per-factor check (three reads and three ``equals``) is most of a factor's Python cost
+when iSAM2 linearises hundreds of unchanged factors in a batch step. Inside
+:meth:`LineReprojectionBatch.frozen` (a promise that one ``Values`` object is not modified,
+which ``ISAM2.update`` keeps for its linearisation point) each *variable* is checked once and
+factors on checked variables return their rows directly.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Sequence
 
@@ -318,6 +325,13 @@ class LineReprojectionBatch:
         #: Factor rows computed error-only, and with Jacobians, so far.
         self.error_rows = 0
         self.jacobian_rows = 0
+        self._linearisations = [0]  # callbacks asked for Jacobians (a cell the closures share)
+        # Frozen sessions (see :meth:`frozen`): [the frozen Values or None, the session number].
+        # A slot is verified in a session when its cached value was compared with (or read
+        # from) the frozen Values during that session.
+        self._session = [None, 1]
+        self._pose_verified: list[int] = []
+        self._line_verified: list[int] = []
         # Variables: pose slots and line slots (a (u_key, w_key) pair), with the gtsam objects the
         # cache was computed at and their numbers.
         self._pose_slot: dict[int, int] = {}
@@ -352,6 +366,11 @@ class LineReprojectionBatch:
     def __len__(self) -> int:
         return self._f_pose.size
 
+    @property
+    def linearisations(self) -> int:
+        """How many times GTSAM linearised a factor of this batch (callbacks asking for H)."""
+        return self._linearisations[0]
+
     # -- building -------------------------------------------------------------------------------
 
     def factor(
@@ -379,6 +398,7 @@ class LineReprojectionBatch:
             pose_slot = self._pose_slot[pose_key] = len(self._pose_keys)
             self._pose_keys.append(pose_key)
             self._pose_obj.append(None)
+            self._pose_verified.append(0)
             self._pose_columns.append(np.nan)  # never equal: read on first use
         line_slot = self._line_slot.get((u_key, w_key))
         if line_slot is None:
@@ -386,6 +406,7 @@ class LineReprojectionBatch:
             self._line_keys.append((u_key, w_key))
             self._u_obj.append(None)
             self._w_obj.append(None)
+            self._line_verified.append(0)
             self._line_columns.append(np.nan)
         index = self._f_pose.append(pose_slot)
         self._f_line.append(line_slot)
@@ -418,6 +439,32 @@ class LineReprojectionBatch:
         self._level[index] = _STALE
         self._fresh_flag[index] = 0  # a later evaluation takes the full refresh
 
+    @contextlib.contextmanager
+    def frozen(self, values: gtsam.Values):
+        """Promise that ``values`` is not modified while the ``with`` block runs.
+
+        Inside the block, a factor evaluated at that very object (``is``) checks each variable
+        against the cache once, not once per factor: the first factor that needs a variable
+        reads and compares it, and later factors on verified variables return their cached rows
+        at once. ``ISAM2.update`` keeps the promise for its linearisation point (see
+        ``ISAM2::update``: new values are inserted and ``theta_.retractMasked`` runs before the
+        first linearisation; the new factors, the relinearised ones and a batch step are all
+        linearised at the same ``theta_``), so :class:`linebackend.isam.IsamRunner` wraps its
+        updates in this (and :func:`linebackend.levenberg_marquardt.levenberg_marquardt` each
+        evaluation). An evaluation at any other ``Values`` inside the block unverifies the
+        variables it reads into the cache, so results stay exact.
+        """
+        state = self._session
+        if state[0] is not None:
+            raise RuntimeError("LineReprojectionBatch.frozen: sessions do not nest")
+        state[0] = values
+        state[1] += 1
+        try:
+            yield
+        finally:
+            state[0] = None
+            state[1] += 1
+
     def clear_cache(self) -> None:
         """Forget all cached evaluations (the factors stay valid)."""
         self._level[:] = bytes(len(self._level))
@@ -429,24 +476,44 @@ class LineReprojectionBatch:
         refresh = self._refresh
         level, rows = self._level, self._rows
         pose_obj, u_obj, w_obj = self._pose_obj, self._u_obj, self._w_obj
+        linearisations = self._linearisations
+        session, pose_verified, line_verified = self._session, self._pose_verified, \
+            self._line_verified
 
         def evaluate(this, values, H):  # noqa: ARG001 - signature fixed by gtsam.CustomFactor
-            world_T_camera = values.atPose3(pose_key)
-            U = values.atRot3(u_key)
-            W = values.atRot2(w_key)
-            cached = (world_T_camera.equals(pose_obj[pose_slot], 0.0)
-                      and U.equals(u_obj[line_slot], 0.0)
-                      and W.equals(w_obj[line_slot], 0.0)) if level[index] else False
+            frozen = values is session[0]
+            if (frozen and level[index] and pose_verified[pose_slot] == session[1]
+                    and line_verified[line_slot] == session[1]):
+                cached = True  # both variables verified against these Values in this session
+            else:
+                world_T_camera = values.atPose3(pose_key)
+                U = values.atRot3(u_key)
+                W = values.atRot2(w_key)
+                cached = (world_T_camera.equals(pose_obj[pose_slot], 0.0)
+                          and U.equals(u_obj[line_slot], 0.0)
+                          and W.equals(w_obj[line_slot], 0.0)) if level[index] else False
+                if cached and frozen:
+                    pose_verified[pose_slot] = line_verified[line_slot] = session[1]
             if H is None:  # error only
                 if not cached:
                     refresh(values, _ERROR, index)
                 return rows[index][0]
+            linearisations[0] += 1
             if not (cached and level[index] == _JACOBIANS):
                 refresh(values, _JACOBIANS, index)
             e, H[0], H[1], H[2] = rows[index]
             return e
 
         return evaluate
+
+    def _verifying(self, values: gtsam.Values) -> int:
+        """Return the mark for slots read from ``values`` (see :meth:`frozen`).
+
+        The current session's number for the frozen Values; 0 (unverified) for any other, whose
+        numbers the cache then holds: a column only changes when its slot is read.
+        """
+        state = self._session
+        return state[1] if values is state[0] else 0
 
     def _read_poses(self, values: gtsam.Values, which=None) -> tuple[np.ndarray, np.ndarray]:
         """Read the pose slots ``which`` (default: all) from ``values``.
@@ -456,6 +523,7 @@ class LineReprojectionBatch:
         present = np.zeros(len(self._pose_keys), dtype=bool)
         found, slots, matrices = [], [], []
         pose_obj, pose_keys = self._pose_obj, self._pose_keys
+        verified, session = self._pose_verified, self._verifying(values)
         for slot in range(len(pose_keys)) if which is None else which:
             key = pose_keys[slot]
             try:
@@ -463,6 +531,7 @@ class LineReprojectionBatch:
             except RuntimeError:  # absent from these values, or not a Pose3 there
                 continue
             found.append(slot)
+            verified[slot] = session
             cached = pose_obj[slot]
             if cached is not None and world_T_camera.equals(cached, 0.0):
                 continue  # the slot's columns hold exactly this pose
@@ -485,6 +554,7 @@ class LineReprojectionBatch:
         present = np.zeros(len(self._line_keys), dtype=bool)
         found, slots, u_matrices, cos_sin = [], [], [], []
         u_obj, w_obj, line_keys = self._u_obj, self._w_obj, self._line_keys
+        verified, session = self._line_verified, self._verifying(values)
         for slot in range(len(line_keys)) if which is None else which:
             u_key, w_key = line_keys[slot]
             try:
@@ -493,6 +563,7 @@ class LineReprojectionBatch:
             except RuntimeError:
                 continue
             found.append(slot)
+            verified[slot] = session
             cached_u, cached_w = u_obj[slot], w_obj[slot]
             if (cached_u is not None and U.equals(cached_u, 0.0)
                     and W.equals(cached_w, 0.0)):
@@ -583,12 +654,14 @@ class LineReprojectionBatch:
         """
         present, changed, read, matrices = set(), [], [], []
         pose_obj, pose_keys = self._pose_obj, self._pose_keys
+        verified, session = self._pose_verified, self._verifying(values)
         for slot in slots:
             try:
                 world_T_camera = values.atPose3(pose_keys[slot])
             except RuntimeError:  # absent from these values, or not a Pose3 there
                 continue
             present.add(slot)
+            verified[slot] = session
             cached = pose_obj[slot]
             if cached is not None:
                 if world_T_camera.equals(cached, 0.0):
@@ -608,6 +681,7 @@ class LineReprojectionBatch:
         """Read the line ``slots`` (U and W) into the cache, one by one; see _read_pose_slots."""
         present, changed, read, matrices, cos_sin = set(), [], [], [], []
         u_obj, w_obj, line_keys = self._u_obj, self._w_obj, self._line_keys
+        verified, session = self._line_verified, self._verifying(values)
         for slot in slots:
             u_key, w_key = line_keys[slot]
             try:
@@ -616,6 +690,7 @@ class LineReprojectionBatch:
             except RuntimeError:
                 continue
             present.add(slot)
+            verified[slot] = session
             cached_u = u_obj[slot]
             if cached_u is not None:
                 if U.equals(cached_u, 0.0) and W.equals(w_obj[slot], 0.0):

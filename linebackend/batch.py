@@ -72,7 +72,7 @@ def active_graph(builder: GraphBuilder) -> gtsam.NonlinearFactorGraph:
     return graph
 
 
-def _optimise(graph, initial, config, costs, on_iteration=None):
+def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None):
     """LM (:mod:`linebackend.levenberg_marquardt`); appends the cost after every iteration."""
     result = levenberg_marquardt(
         graph,
@@ -83,6 +83,7 @@ def _optimise(graph, initial, config, costs, on_iteration=None):
             absolute_error_tol=config.absolute_error_tol,
         ),
         on_iteration=on_iteration,
+        frozen=frozen,
     )
     costs.extend(result.costs)
     return result.values, result.iterations
@@ -154,7 +155,8 @@ def run_batch(
         if initial_error is None:
             initial_error = float(graph.error(values))
             costs.append(initial_error)
-        estimate, its = _optimise(graph, values, config, costs, on_iteration)
+        estimate, its = _optimise(graph, values, config, costs, on_iteration,
+                                  builder.batch.frozen)
         iterations += its
         if round_index == config.outlier_rounds:
             break

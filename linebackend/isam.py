@@ -48,8 +48,11 @@ from linebackend.graph import CHI2_2DOF, FactorKind, GraphBuilder, ObservationSt
 from linebackend.levenberg_marquardt import LMParams, is_indeterminant, levenberg_marquardt
 from linebackend.types import Frame
 
-#: Fraction of the variables above which iSAM2 relinearises everything (GTSAM's rule).
-FULL_RELINEARISATION_FRACTION = 0.65
+#: GTSAM's rule (``kBatchThreshold`` in ``ISAM2::recalculate``): when the top of the Bayes tree
+#: an update removes holds at least this fraction of the variables, iSAM2 takes a batch step
+#: (``recalculateBatch``): it re-orders everything and linearises *every* factor again, cached
+#: linearisations ignored. ``ISAM2Result.batchReorderTriggered`` reports it.
+BATCH_STEP_FRACTION = 0.65
 
 #: The online gate (during the run, on a not yet converged estimate) removes only residuals
 #: this many times the final gate's χ² (default 1: the same threshold; 4× and 16× measured,
@@ -93,7 +96,13 @@ class IsamConfig:
 
 @dataclass(frozen=True)
 class UpdateStats:
-    """Timing and relinearisation of one frame's update."""
+    """Timing and relinearisation of one frame's update.
+
+    ``relinearized`` counts the variables whose linearisation point moved (relinearisation
+    threshold); ``full_relinearisation`` says that every factor was linearised again: iSAM2's
+    batch step (``batch_reorder``, see :data:`BATCH_STEP_FRACTION`) or a rebuild after a
+    recovered exception. Only new factors and factors on moved variables are linearised otherwise.
+    """
 
     frame: int
     update_seconds: float
@@ -105,6 +114,8 @@ class UpdateStats:
     reeliminated: int
     batch_reorder: bool
     full_relinearisation: bool
+    #: line reprojection factors GTSAM linearised during the update (Python callbacks)
+    line_linearisations: int = 0
 
 
 def isam2_params(config: IsamConfig, stiff: bool = False) -> gtsam.ISAM2Params:
@@ -165,11 +176,13 @@ class IsamRunner:
         graph = increment.graph(self.builder)
         removals = self._pending_removals
         self._pending_removals = []
+        linearisations = self.builder.batch.linearisations
         t0 = time.perf_counter()
         result = self._update(
             graph, increment.values, increment.records, removals, increment.new_landmarks
         )
         update_seconds = time.perf_counter() - t0
+        linearisations = self.builder.batch.linearisations - linearisations
         self.estimate = self.isam.calculateEstimate()
         self._frames_done += 1
         if self.config.outlier_gate:
@@ -193,8 +206,8 @@ class IsamRunner:
             relinearized=relinearized,
             reeliminated=reeliminated,
             batch_reorder=batch_reorder,
-            full_relinearisation=relinearized >= FULL_RELINEARISATION_FRACTION * variables
-            and variables > 0,
+            full_relinearisation=batch_reorder,  # a rebuild (result None) counts as batch too
+            line_linearisations=linearisations,
         )
         self.updates.append(stats)
         return stats
@@ -261,7 +274,7 @@ class IsamRunner:
             diagonal_damping=self.config.final_diagonal_damping,
         )
         try:
-            lm = levenberg_marquardt(graph, values, params)
+            lm = levenberg_marquardt(graph, values, params, frozen=self.builder.batch.frozen)
         except RuntimeError as exc:
             if not is_indeterminant(exc):
                 raise
@@ -308,7 +321,8 @@ class IsamRunner:
 
     def _update(self, graph, values, records, removals, new_landmarks):
         try:
-            result = self.isam.update(graph, values, removals)
+            with self.builder.batch.frozen(self._linearization_point):
+                result = self.isam.update(graph, values, removals)
         except RuntimeError as exc:
             if not is_indeterminant(exc):
                 raise
@@ -331,7 +345,8 @@ class IsamRunner:
             graph.add(self.builder.records[index].factor)
         values = values_subset(estimate, set(graph.keyVector()))
         self.isam, self._linearization_point = new_isam2(isam2_params(self.config, self._stiff))
-        result = self.isam.update(graph, values)
+        with self.builder.batch.frozen(self._linearization_point):
+            result = self.isam.update(graph, values)
         self._assign(active, result)
         return graph
 

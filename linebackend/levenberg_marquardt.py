@@ -20,7 +20,9 @@ as a rejected step. Convergence: relative or absolute cost decrease at most the 
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 
 import gtsam
@@ -84,19 +86,33 @@ def _damping_diagonals(
             for key, d in diagonal.items()]
 
 
+def _not_frozen(values: gtsam.Values) -> AbstractContextManager:  # noqa: ARG001
+    return contextlib.nullcontext()
+
+
 def levenberg_marquardt(
     graph: gtsam.NonlinearFactorGraph,
     initial: gtsam.Values,
     params: LMParams = LMParams(),  # noqa: B008 - frozen dataclass
     on_iteration: Callable[[gtsam.Values], None] | None = None,
+    frozen: Callable[[gtsam.Values], AbstractContextManager] | None = None,
 ) -> LMResult:
     """Minimise ``graph.error`` from ``initial`` (see the module docstring).
 
     ``on_iteration`` receives the estimate after every accepted step. ``initial`` is not
-    modified; the result's values hold exactly the keys of ``initial``.
+    modified; the result's values hold exactly the keys of ``initial``. ``frozen(values)``, if
+    given, wraps every evaluation of the graph at ``values`` (which is not modified meanwhile),
+    e.g. :meth:`linebackend.factors.line_reprojection.LineReprojectionBatch.frozen`.
     """
+    if frozen is None:
+        frozen = _not_frozen
+
+    def graph_error(at: gtsam.Values) -> float:
+        with frozen(at):
+            return float(graph.error(at))
+
     values = initial
-    error = float(graph.error(values))
+    error = graph_error(values)
     result = LMResult(values=values, iterations=0, error=error)
     if graph.size() == 0 or error <= 0.0:
         return result
@@ -106,7 +122,8 @@ def levenberg_marquardt(
     units = {dim: gtsam.noiseModel.Unit.Create(dim)
              for dim in {start_zero.at(key).shape[0] for key in keys}}
     while result.iterations < params.max_iterations:
-        linear = graph.linearize(values)
+        with frozen(values):
+            linear = graph.linearize(values)
         zero = values.zeroVectors()
         # Per variable: sqrt(D), and the constant parts of its damping factor.
         damping = [(key, np.sqrt(d), np.zeros(d.shape[0]), units[d.shape[0]])
@@ -126,7 +143,7 @@ def levenberg_marquardt(
                 delta = None
             if delta is not None:
                 candidate = values.retract(delta)
-                new_error = float(graph.error(candidate))
+                new_error = graph_error(candidate)
                 predicted = linear_error_at_zero - float(linear.error(delta))
                 actual = error - new_error
                 fidelity = actual / predicted if predicted > 0.0 else (1.0 if actual >= 0 else -1)

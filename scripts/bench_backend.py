@@ -9,7 +9,10 @@ the same update as its line, the same removals (outlier gate) in the same update
 ISAM2 parameters, fed right after each line step (outside its timing) so that every pipeline's
 update follows the others' work. Measured per step: the time of ``ISAM2.update`` and, for the
 line pipeline, of the whole step (graph building, triangulation, outlier gate). Full
-relinearisations are read from ``ISAM2Result``.
+relinearisations are iSAM2's batch steps, read from ``ISAM2Result.batchReorderTriggered``:
+when the part of the Bayes tree an update re-eliminates holds ≥ 65 % of the variables, GTSAM
+re-orders and linearises every factor (``ISAM2::recalculateBatch``); the line run also counts
+its factors' linearisations per update.
 
 ``--floor`` adds three more mirrors made only of C++ ``gtsam.LinearContainerFactor`` s (fixed
 Jacobians, no Python inside the update), each holding the Jacobian of the real factor at its
@@ -31,7 +34,7 @@ from linebackend.datasets.synthetic import ObservationConfig, simulate
 from linebackend.factors.keys import copy_value, line_u_key, line_w_key, pose_key
 from linebackend.factors.line_reprojection import LineReprojectionBatch
 from linebackend.graph import FactorKind, GraphBuilder
-from linebackend.isam import FULL_RELINEARISATION_FRACTION, IsamConfig, IsamRunner, isam2_params
+from linebackend.isam import IsamConfig, IsamRunner, isam2_params
 from linebackend.pipeline import Mode, refine_log
 
 
@@ -48,7 +51,7 @@ class _Mirror:
         self.isam = gtsam.ISAM2(isam2_params(config))
         self.slot: dict[int, int] = {}  # line-run record index -> slot in this ISAM2
         self.seconds: list[float] = []
-        self.full = self.reorders = self.relinearized = 0
+        self.reorders = self.relinearized = 0
         self.reeliminated: list[int] = []
         self.recalculated: list[int] = []
 
@@ -63,11 +66,9 @@ class _Mirror:
         self.seconds.append(time.perf_counter() - t0)
         for index, slot in zip(records, result.getNewFactorsIndices(), strict=True):
             self.slot[index] = int(slot)
-        n = self.isam.getLinearizationPoint().size()
         self.relinearized += result.getVariablesRelinearized()
         self.reeliminated.append(result.getVariablesReeliminated())
         self.recalculated.append(result.getFactorsRecalculated())
-        self.full += result.getVariablesRelinearized() >= FULL_RELINEARISATION_FRACTION * n
         self.reorders += bool(result.getBatchReorderTriggered())
 
 
@@ -206,7 +207,8 @@ def main() -> None:
     line_update = [u.update_seconds for u in runner.updates]
     line_step = [u.step_seconds for u in runner.updates]
     line_full = sum(u.full_relinearisation for u in runner.updates)
-    line_reorder = sum(u.batch_reorder for u in runner.updates)
+    batch_steps = [u.line_linearisations for u in runner.updates if u.full_relinearisation]
+    incremental = [u.line_linearisations for u in runner.updates if not u.full_relinearisation]
     point = mirrors["point"]
     point_update = point.seconds
 
@@ -224,9 +226,17 @@ def main() -> None:
             np.median(line_update) / np.median(point_update)
         ),
         "line_fps_steps": args.frames / line_total,
+        # iSAM2's batch steps (ISAM2Result.batchReorderTriggered): every factor linearised again
         "line_full_relinearisations": int(line_full),
-        "line_batch_reorders": int(line_reorder),
-        "point_full_relinearisations": int(point.full),
+        "point_full_relinearisations": int(point.reorders),
+        "line_factor_linearisations_per_update_median (incremental, batch steps)": [
+            float(np.median(incremental)) if incremental else None,
+            float(np.median(batch_steps)) if batch_steps else None],
+        "line_update_median_ms (incremental, batch steps)": [
+            float(np.median([u.update_seconds for u in runner.updates
+                             if not u.full_relinearisation]) * 1e3),
+            float(np.median([u.update_seconds for u in runner.updates
+                             if u.full_relinearisation]) * 1e3) if batch_steps else None],
         "line_variables_relinearised_total": int(sum(u.relinearized for u in runner.updates)),
         "point_variables_relinearised_total": int(point.relinearized),
         "line_factors_removed_total": int(sum(u.removed_factors for u in runner.updates)),
@@ -234,7 +244,6 @@ def main() -> None:
         "point_variables_reeliminated_total": int(sum(point.reeliminated)),
         "line_factors_recalculated_total": int(sum(line_recalculated)),
         "point_factors_recalculated_total": int(sum(point.recalculated)),
-        "point_batch_reorders": int(point.reorders),
         "batch_total_s (iSAM2 + LM)": batch_total,
         "batch_lm_s": batch.line_map.stats["stage_seconds"].get("batch_s"),
         "batch_lm_iterations": batch.stats.lm_iterations,

@@ -261,3 +261,61 @@ def test_isam2_callbacks_get_the_linearisation_point_without_a_copy():
     runner.finish()
     assert runner._linearization_point is runner.isam.getLinearizationPoint()
     assert runner._linearization_point.size() > 0
+
+
+def test_full_relinearisation_means_every_line_factor_was_linearised():
+    """``UpdateStats.full_relinearisation`` is iSAM2's batch step: every factor linearised again.
+
+    Counted independently of the flag, from the line factors' callbacks in each update: in a
+    batch step each line factor in the ISAM2 once, plus the new ones once more (linearised on
+    arrival, then again with all the others); otherwise far fewer (iSAM2 reuses its cached
+    linearisations).
+    """
+    from linebackend.graph import FactorKind
+
+    log = simulate("room", frames=60, seed=0, config=ObservationConfig(outlier_rate=0.05))
+    builder = GraphBuilder(log.header)
+    runner = IsamRunner(builder)
+    batch_steps = 0
+    for frame in log.frames:
+        stats = runner.step(frame)  # the gate's removals reach the ISAM2 at the next update
+        in_isam = runner.isam.getFactorsUnsafe()
+        lines = sum(1 for i in range(in_isam.size())
+                    if in_isam.exists(i) and isinstance(in_isam.at(i), gtsam.CustomFactor))
+        new = sum(1 for i in builder.records[-stats.new_factors:]
+                  if i.kind is FactorKind.LINE) if stats.new_factors else 0
+        if stats.full_relinearisation:
+            batch_steps += lines > 100
+            assert stats.line_linearisations == lines + new, stats
+        elif stats.variables > 60:
+            assert new <= stats.line_linearisations < 0.5 * lines, stats
+    assert batch_steps >= 1  # a batch step on a grown map occurs on this log
+    assert all(u.full_relinearisation == u.batch_reorder for u in runner.updates)
+
+
+def test_frozen_sessions_change_no_number(monkeypatch):
+    """The runner's updates and the final LM run in ``batch.frozen`` sessions (each variable
+    checked once per update instead of once per factor); the estimate is bit for bit the one
+    without them."""
+    import contextlib
+
+    from linebackend.factors.line_reprojection import LineReprojectionBatch
+
+    log = simulate("room", frames=25, seed=4, config=ObservationConfig(outlier_rate=0.05))
+
+    def run():
+        runner = IsamRunner(GraphBuilder(log.header))
+        for frame in log.frames:
+            runner.step(frame)
+        runner.finish()
+        return runner.estimate
+
+    with_sessions = run()
+    monkeypatch.setattr(LineReprojectionBatch, "frozen",
+                        lambda self, values: contextlib.nullcontext())
+    without = run()
+    assert with_sessions.size() == without.size() > 0
+    read = {"x": "atPose3", "u": "atRot3", "w": "atRot2"}
+    for key in without.keys():
+        at = read[chr(gtsam.Symbol(key).chr())]
+        assert getattr(with_sessions, at)(key).equals(getattr(without, at)(key), 0.0), key

@@ -403,3 +403,62 @@ def test_wrong_value_type_is_a_python_exception():
     values.insert(W_KEY, gtsam.Rot2())
     with pytest.raises(RuntimeError):
         factor.linearize(values)
+
+
+def jacobian(factor: gtsam.CustomFactor, values: gtsam.Values) -> np.ndarray:
+    """A copy of the whitened Jacobian (``getA()`` views memory of the linear factor)."""
+    linear = factor.linearize(values)
+    return np.array(linear.getA())
+
+
+def _two_factor_setup(seed: int):
+    rng = np.random.default_rng(seed)
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+    calibration, K, world_T_camera, p, q, start_px, end_px = random_configuration(rng)
+    U, W = orthonormal_from_points(p, q)
+    batch = LineReprojectionBatch()
+    other_pose = gtsam.symbol("x", 1)
+    factors = [batch.factor(pose, U_KEY, W_KEY, calibration, start_px, end_px, noise)
+               for pose in (POSE_KEY, other_pose)]
+    values = values_of(world_T_camera, U, W)
+    values.insert(other_pose, world_T_camera.retract(rng.normal(0, 0.05, 6)))
+
+    def alone(pose, at):
+        factor = LineReprojectionBatch().factor(pose, U_KEY, W_KEY, calibration, start_px,
+                                                end_px, noise)
+        return jacobian(factor, at)
+
+    return rng, batch, factors, values, alone
+
+
+def test_frozen_session_is_exact_when_other_values_are_evaluated_inside_it():
+    """Inside ``batch.frozen(values)`` variables are verified once; evaluating at any other
+    Values puts other numbers into the cache, after which the frozen Values must be read again:
+    the rows returned at the frozen Values are still its own (else they would be the other's)."""
+    rng, batch, factors, values, alone = _two_factor_setup(21)
+    moved = gtsam.Values(values)
+    moved.update(U_KEY, values.atRot3(U_KEY).retract(rng.normal(0, 0.05, 3)))
+    with batch.frozen(values):
+        for factor in factors:
+            factor.linearize(values)  # verified against `values`
+        factors[0].linearize(moved)  # the cache now holds `moved`'s line
+        for factor, pose in zip(factors, (POSE_KEY, gtsam.symbol("x", 1)), strict=True):
+            np.testing.assert_array_equal(jacobian(factor, values), alone(pose, values))
+        np.testing.assert_array_equal(jacobian(factors[1], moved),
+                                      alone(gtsam.symbol("x", 1), moved))
+    with pytest.raises(RuntimeError, match="nest"), batch.frozen(values), batch.frozen(values):
+        pass
+
+
+def test_frozen_session_skips_the_per_factor_reads():
+    """What the session saves is real: inside it a factor on verified variables returns its
+    rows without reading the Values — so a Values changed in place behind the session's back
+    (breaking its promise) is not seen, while outside a session it is."""
+    rng, batch, factors, values, alone = _two_factor_setup(22)
+    with batch.frozen(values):
+        before = jacobian(factors[1], values)
+        values.update(U_KEY, values.atRot3(U_KEY).retract(rng.normal(0, 0.05, 3)))
+        np.testing.assert_array_equal(jacobian(factors[1], values), before)
+    np.testing.assert_array_equal(jacobian(factors[1], values),
+                                  alone(gtsam.symbol("x", 1), values))
+    assert not np.array_equal(alone(gtsam.symbol("x", 1), values), before)
