@@ -362,6 +362,11 @@ class LineReprojectionBatch:
         # Per factor, views (error, e_D_pose, e_D_U, e_D_W) into the result arrays: a list lookup
         # is cheaper than numpy indexing in the per-factor callback. Rebuilt when arrays grow.
         self._rows: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        # Per factor, its Jacobians as a gtsam.JacobianVector (C++ matrices), made at the first
+        # linearisation after they were computed: handing GTSAM ``H[:] = jacobians`` copies in
+        # C++, where ``H[0], H[1], H[2] = ...`` converts three numpy arrays (measured: an
+        # empty CustomFactor's linearisation 3.5 -> 1.5 µs). None when not made or outdated.
+        self._jacobians: list[gtsam.JacobianVector | None] = []
 
     def __len__(self) -> int:
         return self._f_pose.size
@@ -426,6 +431,7 @@ class LineReprojectionBatch:
             self._rows[:] = zip(*(arr.view for arr in results))
         else:
             self._rows.append(tuple(arr.view[index] for arr in results))
+        self._jacobians.append(None)
         return gtsam.CustomFactor(noise_model, [pose_key, u_key, w_key],
                                   self._callback(index, pose_key, u_key, w_key,
                                                  pose_slot, line_slot))
@@ -474,9 +480,10 @@ class LineReprojectionBatch:
     def _callback(self, index, pose_key, u_key, w_key, pose_slot, line_slot):
         # The hot path of every linearisation: keep it to list lookups and the exact checks.
         refresh = self._refresh
-        level, rows = self._level, self._rows
+        level, rows, jacobians = self._level, self._rows, self._jacobians
         pose_obj, u_obj, w_obj = self._pose_obj, self._u_obj, self._w_obj
         linearisations = self._linearisations
+        make_jacobians = gtsam.JacobianVector
         session, pose_verified, line_verified = self._session, self._pose_verified, \
             self._line_verified
 
@@ -501,8 +508,12 @@ class LineReprojectionBatch:
             linearisations[0] += 1
             if not (cached and level[index] == _JACOBIANS):
                 refresh(values, _JACOBIANS, index)
-            e, H[0], H[1], H[2] = rows[index]
-            return e
+            row = rows[index]
+            matrices = jacobians[index]
+            if matrices is None:
+                matrices = jacobians[index] = make_jacobians(row[1:])
+            H[:] = matrices  # the three Jacobians, copied in C++
+            return row[0]
 
         return evaluate
 
@@ -740,6 +751,12 @@ class LineReprojectionBatch:
             self._J_pose.view[todo] = e_D_pose
             self._J_u.view[todo] = e_D_U
             self._J_w.view[todo] = e_D_W
+            jacobians = self._jacobians  # outdated now
+            if isinstance(todo, slice):
+                jacobians[:] = [None] * len(jacobians)
+            else:
+                for index in todo.tolist():
+                    jacobians[index] = None
         level[todo] = need
 
 

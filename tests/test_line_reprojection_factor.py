@@ -462,3 +462,24 @@ def test_frozen_session_skips_the_per_factor_reads():
     np.testing.assert_array_equal(jacobian(factors[1], values),
                                   alone(gtsam.symbol("x", 1), values))
     assert not np.array_equal(alone(gtsam.symbol("x", 1), values), before)
+
+
+def test_jacobians_handed_to_gtsam_follow_every_recomputation():
+    """Each factor keeps its Jacobians as a gtsam.JacobianVector between linearisations at the
+    same point; after any change (in place, or other Values) they are those of the new point."""
+    rng, batch, factors, values, alone = _two_factor_setup(23)
+    # a factor on another line: unchanged below, so the others are recomputed by index
+    other_u, other_w = gtsam.symbol("u", 5), gtsam.symbol("w", 5)
+    values.insert(other_u, gtsam.Rot3.Expmap(rng.normal(size=3)))
+    values.insert(other_w, gtsam.Rot2(0.7))
+    batch.factor(POSE_KEY, other_u, other_w, gtsam.Cal3_S2(500, 500, 0, 320, 240), [10, 20],
+                 [300, 200], gtsam.noiseModel.Isotropic.Sigma(2, 1.0)).linearize(values)
+    for _ in range(2):
+        np.testing.assert_array_equal(jacobian(factors[1], values),
+                                      alone(gtsam.symbol("x", 1), values))
+    for step in range(3):
+        values.update(U_KEY, values.atRot3(U_KEY).retract(rng.normal(0, 0.05, 3)))
+        if step == 1:
+            factors[1].unwhitenedError(values)  # an error-only pass in between
+        for factor, pose in zip(factors, (POSE_KEY, gtsam.symbol("x", 1)), strict=True):
+            np.testing.assert_array_equal(jacobian(factor, values), alone(pose, values))
