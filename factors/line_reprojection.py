@@ -362,11 +362,13 @@ class LineReprojectionBatch:
         # Per factor, views (error, e_D_pose, e_D_U, e_D_W) into the result arrays: a list lookup
         # is cheaper than numpy indexing in the per-factor callback. Rebuilt when arrays grow.
         self._rows: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-        # Per factor, its Jacobians as a gtsam.JacobianVector (C++ matrices), made at the first
-        # linearisation after they were computed: handing GTSAM ``H[:] = jacobians`` copies in
-        # C++, where ``H[0], H[1], H[2] = ...`` converts three numpy arrays (measured: an
-        # empty CustomFactor's linearisation 3.5 -> 1.5 µs). None when not made or outdated.
-        self._jacobians: list[gtsam.JacobianVector | None] = []
+        # Per factor, its Jacobians as a gtsam.JacobianVector (C++ matrices), made when a factor
+        # is linearised a second time at the same rows: handing GTSAM ``H[:] = jacobians``
+        # copies in C++, where ``H[0], H[1], H[2] = ...`` converts three numpy arrays (measured:
+        # an empty CustomFactor's linearisation 3.5 -> 1.5 µs; making the vector costs about
+        # one conversion more, so not at the first use). None: not linearised since computed;
+        # False: once.
+        self._jacobians: list[gtsam.JacobianVector | bool | None] = []
 
     def __len__(self) -> int:
         return self._f_pose.size
@@ -510,9 +512,13 @@ class LineReprojectionBatch:
                 refresh(values, _JACOBIANS, index)
             row = rows[index]
             matrices = jacobians[index]
-            if matrices is None:
-                matrices = jacobians[index] = make_jacobians(row[1:])
-            H[:] = matrices  # the three Jacobians, copied in C++
+            if matrices is None:  # first linearisation since computed: three conversions
+                jacobians[index] = False
+                _, H[0], H[1], H[2] = row
+            else:
+                if matrices is False:  # linearised again at these rows: keep them in C++
+                    matrices = jacobians[index] = make_jacobians(row[1:])
+                H[:] = matrices  # the three Jacobians, copied in C++
             return row[0]
 
         return evaluate

@@ -3,10 +3,13 @@
 
 All three graphs have the same number of factors on the same kind of variables (one Pose3 per
 camera, one landmark per factor's line or point), measured side by side in one run; the script
-prints the median µs per factor over repeats and the ratios. ``linearize`` and ``error`` evaluate
-the same ``gtsam.Values`` again (for our factor the cache is then valid: only the per-factor
-checks run); the ``(new)`` columns evaluate a freshly perturbed copy each time, as every
-Levenberg–Marquardt iteration and trial step does, so our cache is refreshed on every call.
+prints the median µs per factor over repeats and the ratios. Per repeat, in this order:
+``linearize`` at the base ``gtsam.Values`` (our cache was left at other values by the previous
+repeat, so it is refreshed: every factor computed again), ``linearize(again)`` at the same
+Values right after (cache valid: only the per-factor checks run and the Jacobians kept in C++ are
+handed over — what iSAM2's batch steps do to unchanged factors), ``error`` there, then the
+``(new)`` columns at freshly perturbed copies, as every Levenberg–Marquardt iteration and trial
+step does.
 
 Usage: ``python scripts/bench_factors.py [--factors N] [--repeats R]``
 """
@@ -86,7 +89,7 @@ def main() -> None:
 
     graphs = {"empty CustomFactor": empty_graph, "line factor (ours)": line_graph,
               "C++ point factor": point_graph}
-    columns = ("linearize", "error", "linearize(new)", "error(new)")
+    columns = ("linearize", "linearize(again)", "error", "linearize(new)", "error(new)")
     # Interleaved: in every repeat each graph runs each case back to back, so load on this
     # shared machine hits all of them alike; ratios are medians of per-repeat ratios.
     samples = {name: {c: [] for c in columns} for name in graphs}
@@ -96,6 +99,7 @@ def main() -> None:
         new_values = perturbed[r]
         for name, graph in graphs.items():
             cases = {"linearize": lambda g=graph: g.linearize(values),
+                     "linearize(again)": lambda g=graph: g.linearize(values),
                      "error": lambda g=graph: g.error(values),
                      "linearize(new)": lambda g=graph, v=new_values: g.linearize(v),
                      "error(new)": lambda g=graph, v=perturbed[r + 1]: g.error(v)}
@@ -106,16 +110,16 @@ def main() -> None:
 
     print(f"{n} factors, {args.cameras} cameras, {args.repeats} interleaved repeats; "
           "median µs per factor\n")
-    print(f"{'':<22}" + "".join(f"{c:>16}" for c in columns))
+    print(f"{'':<22}" + "".join(f"{c:>17}" for c in columns))
     for name in graphs:
-        print(f"{name:<22}" + "".join(f"{statistics.median(samples[name][c]):>16.2f}"
+        print(f"{name:<22}" + "".join(f"{statistics.median(samples[name][c]):>17.2f}"
                                       for c in columns))
     print()
     ours = samples["line factor (ours)"]
     for reference in ("empty CustomFactor", "C++ point factor"):
         ratios = [statistics.median(o / b for o, b in zip(ours[c], samples[reference][c]))
                   for c in columns]
-        print(f"{'ours / ' + reference:<30}" + "".join(f"{x:>11.2f}x" for x in ratios))
+        print(f"{'ours / ' + reference:<22}" + "".join(f"{x:>16.2f}x" for x in ratios))
     print("\ntargets: linearize <= 3x and error <= 4x the empty CustomFactor")
 
 if __name__ == "__main__":
