@@ -5,9 +5,10 @@ All three graphs have the same number of factors on the same kind of variables (
 camera, one landmark per factor's line or point), measured side by side in one run; the script
 prints the median µs per factor over repeats and the ratios. Per repeat, in this order:
 ``linearize`` at the base ``gtsam.Values`` (our cache was left at other values by the previous
-repeat, so it is refreshed: every factor computed again), ``linearize(again)`` at the same
-Values right after (cache valid: only the per-factor checks run and the Jacobians kept in C++ are
-handed over — what iSAM2's batch steps do to unchanged factors), ``error`` there, then the
+repeat, so it is refreshed: every factor computed again), then untimed a second time (our
+factor keeps its Jacobians in C++ from this one on) and ``linearize(3rd)`` a third (cache
+valid: only the per-factor checks, and the kept Jacobians handed over — what iSAM2's batch
+steps do to factors whose variables did not move), ``error`` there, then the
 ``(new)`` columns at freshly perturbed copies, as every Levenberg–Marquardt iteration and trial
 step does.
 
@@ -89,7 +90,7 @@ def main() -> None:
 
     graphs = {"empty CustomFactor": empty_graph, "line factor (ours)": line_graph,
               "C++ point factor": point_graph}
-    columns = ("linearize", "linearize(again)", "error", "linearize(new)", "error(new)")
+    columns = ("linearize", "linearize(3rd)", "error", "linearize(new)", "error(new)")
     # Interleaved: in every repeat each graph runs each case back to back, so load on this
     # shared machine hits all of them alike; ratios are medians of per-repeat ratios.
     samples = {name: {c: [] for c in columns} for name in graphs}
@@ -99,11 +100,13 @@ def main() -> None:
         new_values = perturbed[r]
         for name, graph in graphs.items():
             cases = {"linearize": lambda g=graph: g.linearize(values),
-                     "linearize(again)": lambda g=graph: g.linearize(values),
+                     "linearize(3rd)": lambda g=graph: g.linearize(values),
                      "error": lambda g=graph: g.error(values),
                      "linearize(new)": lambda g=graph, v=new_values: g.linearize(v),
                      "error(new)": lambda g=graph, v=perturbed[r + 1]: g.error(v)}
             for column in columns:
+                if column == "linearize(3rd)":
+                    graph.linearize(values)  # the second, untimed
                 start = time.perf_counter()
                 cases[column]()
                 samples[name][column].append((time.perf_counter() - start) / n * 1e6)
