@@ -10,7 +10,8 @@ factor keeps its Jacobians in C++ from this one on) and ``linearize(3rd)`` a thi
 valid: only the per-factor checks, and the kept Jacobians handed over — what iSAM2's batch
 steps do to factors whose variables did not move), ``error`` there, then the
 ``(new)`` columns at freshly perturbed copies, as every Levenberg–Marquardt iteration and trial
-step does.
+step does; the ``frozen`` columns the same inside ``LineReprojectionBatch.frozen(values)``, as
+our iSAM2 runner and Levenberg–Marquardt evaluate (each variable checked once, not per factor).
 
 Usage: ``python scripts/bench_factors.py [--factors N] [--repeats R]``
 """
@@ -65,7 +66,7 @@ def build(n_factors: int, n_cameras: int, rng: np.random.Generator):
         empty_graph.add(gtsam.CustomFactor(noise, list(keys), empty))
         point_graph.add(gtsam.GenericProjectionFactorCal3_S2(
             gtsam.Point2(*start), noise, pose_key(i), gtsam.symbol("l", j), calibration))
-    return values, line_graph, empty_graph, point_graph
+    return values, line_graph, empty_graph, point_graph, batch
 
 
 def perturb(values: gtsam.Values, rng: np.random.Generator) -> gtsam.Values:
@@ -77,6 +78,13 @@ def perturb(values: gtsam.Values, rng: np.random.Generator) -> gtsam.Values:
     return values.retract(delta)
 
 
+def _frozen(graph, values, batch, evaluate):
+    """``evaluate()`` inside ``batch.frozen(values)`` (a no-op for the graphs without our factor,
+    whose cost it does not change), as our Levenberg–Marquardt evaluates."""
+    with batch.frozen(values):
+        return evaluate()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--factors", type=int, default=6000)
@@ -84,13 +92,15 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=21)
     args = parser.parse_args()
     rng = np.random.default_rng(0)
-    values, line_graph, empty_graph, point_graph = build(args.factors, args.cameras, rng)
+    values, line_graph, empty_graph, point_graph, batch = build(args.factors, args.cameras, rng)
     n = args.factors
     perturbed = [perturb(values, rng) for _ in range(args.repeats + 1)]
 
     graphs = {"empty CustomFactor": empty_graph, "line factor (ours)": line_graph,
               "C++ point factor": point_graph}
-    columns = ("linearize", "linearize(3rd)", "error", "linearize(new)", "error(new)")
+    columns = ("linearize", "linearize(3rd)", "error", "linearize(new)", "error(new)",
+               "linearize(new,frozen)", "error(new,frozen)")
+    perturbed_frozen = [perturb(values, rng) for _ in range(2 * args.repeats)]
     # Interleaved: in every repeat each graph runs each case back to back, so load on this
     # shared machine hits all of them alike; ratios are medians of per-repeat ratios.
     samples = {name: {c: [] for c in columns} for name in graphs}
@@ -103,7 +113,11 @@ def main() -> None:
                      "linearize(3rd)": lambda g=graph: g.linearize(values),
                      "error": lambda g=graph: g.error(values),
                      "linearize(new)": lambda g=graph, v=new_values: g.linearize(v),
-                     "error(new)": lambda g=graph, v=perturbed[r + 1]: g.error(v)}
+                     "error(new)": lambda g=graph, v=perturbed[r + 1]: g.error(v),
+                     "linearize(new,frozen)": lambda g=graph, v=perturbed_frozen[2 * r]:
+                         _frozen(g, v, batch, lambda: g.linearize(v)),
+                     "error(new,frozen)": lambda g=graph, v=perturbed_frozen[2 * r + 1]:
+                         _frozen(g, v, batch, lambda: g.error(v))}
             for column in columns:
                 if column == "linearize(3rd)":
                     graph.linearize(values)  # the second, untimed
@@ -113,16 +127,17 @@ def main() -> None:
 
     print(f"{n} factors, {args.cameras} cameras, {args.repeats} interleaved repeats; "
           "median µs per factor\n")
-    print(f"{'':<22}" + "".join(f"{c:>17}" for c in columns))
+    width = max(len(c) for c in columns) + 2
+    print(f"{'':<22}" + "".join(f"{c:>{width}}" for c in columns))
     for name in graphs:
-        print(f"{name:<22}" + "".join(f"{statistics.median(samples[name][c]):>17.2f}"
+        print(f"{name:<22}" + "".join(f"{statistics.median(samples[name][c]):>{width}.2f}"
                                       for c in columns))
     print()
     ours = samples["line factor (ours)"]
     for reference in ("empty CustomFactor", "C++ point factor"):
         ratios = [statistics.median(o / b for o, b in zip(ours[c], samples[reference][c]))
                   for c in columns]
-        print(f"{'ours / ' + reference:<22}" + "".join(f"{x:>16.2f}x" for x in ratios))
+        print(f"{'ours / ' + reference:<22}" + "".join(f"{x:>{width - 1}.2f}x" for x in ratios))
     print("\ntargets: linearize <= 3x and error <= 4x the empty CustomFactor")
 
 if __name__ == "__main__":
