@@ -314,8 +314,9 @@ class LineReprojectionBatch:
     ) -> None:
         if not (math.isfinite(degenerate_residual_px) and degenerate_residual_px >= 0.0):
             raise ValueError("degenerate_residual_px must be finite and >= 0")
-        self.degenerate_residual_px = float(degenerate_residual_px)
-        self.degeneracy_tol = float(degeneracy_tol)
+        # read-only (properties below): cached rows were computed with them
+        self._degenerate_residual_px = float(degenerate_residual_px)
+        self._degeneracy_tol = float(degeneracy_tol)
         #: Number of factor evaluations that met a collapsed line image.
         self.degenerate_evaluations = 0
         #: Number of cache refreshes (vectorised passes) so far, and how many were of the
@@ -372,6 +373,16 @@ class LineReprojectionBatch:
 
     def __len__(self) -> int:
         return self._f_pose.size
+
+    @property
+    def degenerate_residual_px(self) -> float:
+        """Error per endpoint returned when the image of the line collapses (read-only)."""
+        return self._degenerate_residual_px
+
+    @property
+    def degeneracy_tol(self) -> float:
+        """Relative tolerance of the collapse test (read-only)."""
+        return self._degeneracy_tol
 
     @property
     def linearisations(self) -> int:

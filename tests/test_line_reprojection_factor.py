@@ -483,3 +483,13 @@ def test_jacobians_handed_to_gtsam_follow_every_recomputation():
             factors[1].unwhitenedError(values)  # an error-only pass in between
         for factor, pose in zip(factors, (POSE_KEY, gtsam.symbol("x", 1)), strict=True):
             np.testing.assert_array_equal(jacobian(factor, values), alone(pose, values))
+
+
+def test_degeneracy_settings_are_read_only():
+    """Cached rows were computed with them: changing them later would return stale rows."""
+    batch = LineReprojectionBatch(degenerate_residual_px=500.0, degeneracy_tol=1e-8)
+    assert (batch.degenerate_residual_px, batch.degeneracy_tol) == (500.0, 1e-8)
+    with pytest.raises(AttributeError):
+        batch.degenerate_residual_px = 1.0
+    with pytest.raises(AttributeError):
+        batch.degeneracy_tol = 1.0
