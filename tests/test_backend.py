@@ -278,12 +278,14 @@ def test_full_relinearisation_means_every_line_factor_was_linearised():
     runner = IsamRunner(builder)
     batch_steps = 0
     for frame in log.frames:
+        before = len(builder.records)
         stats = runner.step(frame)  # the gate's removals reach the ISAM2 at the next update
         in_isam = runner.isam.getFactorsUnsafe()
         lines = sum(1 for i in range(in_isam.size())
                     if in_isam.exists(i) and isinstance(in_isam.at(i), gtsam.CustomFactor))
-        new = sum(1 for i in builder.records[-stats.new_factors:]
-                  if i.kind is FactorKind.LINE) if stats.new_factors else 0
+        # line factors this update added (readmissions made after it wait for the next one)
+        new = sum(1 for r in builder.records[before:]
+                  if r.kind is FactorKind.LINE and r.graph_index >= 0)
         if stats.full_relinearisation:
             batch_steps += lines > 100
             assert stats.line_linearisations == lines + new, stats
