@@ -31,11 +31,12 @@ factors are:
 
 Landmarks are created by :func:`linebackend.triangulation.triangulate_line` when a track passes
 its gates (the track's views at the current pose estimates); tracks that fail wait for more
-views and are retried when they have grown by :attr:`GraphConfig.retry_growth`, and once more
-with all their views at the end of the log (:meth:`GraphBuilder.initialise_remaining`, at the
-converged poses in iSAM2 mode, with gates tightened by
-:attr:`GraphConfig.final_attempt_gate_scale`). Tracks that never pass are reported by
-:meth:`GraphBuilder.uninitialised_tracks`.
+views and are retried when they have grown by :attr:`GraphConfig.retry_growth`; a track not
+observed for :attr:`GraphConfig.track_end_frames` frames is tried at once with all its views,
+and every track that grew since its last attempt once more at the end of the log
+(:meth:`GraphBuilder.initialise_remaining`, at the converged poses in iSAM2 mode); these last
+attempts use gates tightened by :attr:`GraphConfig.final_attempt_gate_scale`. Tracks that
+never pass are reported by :meth:`GraphBuilder.uninitialised_tracks`.
 """
 
 from __future__ import annotations
@@ -141,6 +142,12 @@ class GraphConfig:
     #: the room at σ = 2 px 33 % worse (the added lines sit at the 2° gate); 0.75 kept only a
     #: third of the room's gain.
     final_attempt_gate_scale: float = 0.85
+    #: A track not observed for :attr:`track_end_frames` frames has (for now) ended: if it grew
+    #: since its last attempt it is tried at once, with all its views and the gates of the
+    #: last attempt, so that its line joins the online map when the camera passes it instead
+    #: of at the end of the log (a failure is tried again there, at the converged poses).
+    ended_track_attempt: bool = True
+    track_end_frames: int = 3
 
 
 @dataclass(eq=False)
@@ -175,6 +182,7 @@ class Track:
     last_status: TriangulationStatus | None = None
     initialised_at_frame: int = -1
     last_attempt_views: int = 0
+    ended_attempt_views: int = 0
 
     def active_count(self) -> int:
         """Count the observations with a factor in the graph."""
@@ -293,6 +301,7 @@ class GraphBuilder:
         )
         self.records: list[FactorRecord] = []
         self.tracks: dict[int, Track] = {}
+        self._last_seen: dict[int, list[Track]] = {}  # frame -> tracks observed there
         self.frames: list[int] = []
         self.stamps: dict[int, float] = {}
         #: Initial guesses of the poses, ``{frame: world_T_camera}`` (dead reckoning).
@@ -447,21 +456,55 @@ class GraphBuilder:
                 records.append(self._line_record(track, obs))
         self._readmit.clear()
 
+        self._last_seen[f] = touched
+
         # New landmarks.
         new_landmarks = []
-        for track in touched:
+        for track in touched + self._ended_tracks():
             n = len(track.frames)
             # Retry when the track grew by 30 % since the last attempt (at least one view):
             # a track that never passes costs O(log n) attempts.
-            if n < self.config.triangulation.min_views or n < track.last_attempt_views + max(
-                1, math.ceil(self.config.retry_growth * track.last_attempt_views)
-            ):
-                continue
-            track.last_attempt_views = n
-            records.extend(self._try_initialise(track, f, guess, estimate, values))
+            if track.frames[-1] != f:  # ended (see _ended_tracks): the last attempt's gates
+                track.ended_attempt_views = n
+                records.extend(self._try_initialise(track, f, guess, estimate, values,
+                                                    self._last_attempt_gates()))
+            else:
+                if n < self.config.triangulation.min_views or n < track.last_attempt_views + max(
+                    1, math.ceil(self.config.retry_growth * track.last_attempt_views)
+                ):
+                    continue
+                track.last_attempt_views = n
+                records.extend(self._try_initialise(track, f, guess, estimate, values))
             if track.initialised:
                 new_landmarks.append(track.line_id)
         return GraphIncrement(records=records, values=values, new_landmarks=new_landmarks)
+
+    def _ended_tracks(self) -> list[Track]:
+        """Return the tracks that ended now, to be tried once more.
+
+        Ended: last observed exactly :attr:`GraphConfig.track_end_frames` frames ago, grown
+        since the last attempt (and since an earlier end).
+        """
+        k = self.config.track_end_frames
+        if not self.config.ended_track_attempt or len(self.frames) <= k:
+            return []
+        then = self.frames[-1 - k]
+        ended = []
+        for track in self._last_seen.pop(then, []):
+            n = len(track.frames)
+            if (track.frames[-1] == then and not track.initialised and not track.dropped
+                    and n >= self.config.triangulation.min_views
+                    and n > max(track.last_attempt_views, track.ended_attempt_views)):
+                ended.append(track)
+        return ended
+
+    def _last_attempt_gates(self) -> TriangulationConfig:
+        scale = self.config.final_attempt_gate_scale
+        return dataclasses.replace(
+            self._triangulation,
+            max_direction_sigma_deg=scale * self._triangulation.max_direction_sigma_deg,
+            max_position_sigma_ratio=scale * self._triangulation.max_position_sigma_ratio,
+        )
 
     def initialise_remaining(self, estimate: gtsam.Values | None = None) -> GraphIncrement:
         """Retry, with all their views, the tracks that grew since their last attempt.
@@ -475,12 +518,7 @@ class GraphBuilder:
         records: list[int] = []
         values = gtsam.Values()
         new_landmarks = []
-        scale = self.config.final_attempt_gate_scale
-        gates = dataclasses.replace(
-            self._triangulation,
-            max_direction_sigma_deg=scale * self._triangulation.max_direction_sigma_deg,
-            max_position_sigma_ratio=scale * self._triangulation.max_position_sigma_ratio,
-        )
+        gates = self._last_attempt_gates()
         if self.config.final_attempt:
             for track in self.tracks.values():
                 n = len(track.frames)

@@ -273,7 +273,7 @@ def test_full_relinearisation_means_every_line_factor_was_linearised():
     """
     from linebackend.graph import FactorKind
 
-    log = simulate("room", frames=60, seed=0, config=ObservationConfig(outlier_rate=0.05))
+    log = simulate("room", frames=80, seed=0, config=ObservationConfig(outlier_rate=0.05))
     builder = GraphBuilder(log.header)
     runner = IsamRunner(builder)
     batch_steps = 0
@@ -321,3 +321,33 @@ def test_frozen_sessions_change_no_number(monkeypatch):
     for key in without.keys():
         at = read[chr(gtsam.Symbol(key).chr())]
         assert getattr(with_sessions, at)(key).equals(getattr(without, at)(key), 0.0), key
+
+
+def test_a_track_that_ends_is_tried_at_once_and_its_line_joins_the_online_map():
+    """Forward corridor: lines the camera has passed join the map k frames after their last
+    view (``GraphConfig.track_end_frames``) instead of at the end of the log; off, far fewer
+    lines exist before ``finish()``, and the final map is about the same."""
+    from linebackend.graph import GraphConfig
+
+    log = simulate("corridor", frames=60, seed=0, config=ObservationConfig(outlier_rate=0.05))
+
+    def run(ended: bool):
+        builder = GraphBuilder(log.header, GraphConfig(ended_track_attempt=ended))
+        runner = IsamRunner(builder)
+        for frame in log.frames:
+            runner.step(frame)
+        online = set(builder.landmarks())
+        runner.finish()
+        return builder, online, set(builder.landmarks())
+
+    builder, online, final = run(True)
+    _, online_off, final_off = run(False)
+    assert len(online) >= 1.5 * len(online_off)
+    assert abs(len(final) - len(final_off)) <= 0.1 * len(final_off)
+    frames = [int(f.frame) for f in log.frames]
+    k = GraphConfig().track_end_frames
+    ended = [t for t in builder.tracks.values()
+             if t.initialised and t.line_id in online and t.initialised_at_frame not in t.frames]
+    assert ended  # landmarks made from tracks that had ended
+    for track in ended:
+        assert frames.index(track.initialised_at_frame) == frames.index(track.frames[-1]) + k
