@@ -31,9 +31,10 @@ factors are:
 
 Landmarks are created by :func:`linebackend.triangulation.triangulate_line` when a track passes
 its gates (the track's views at the current pose estimates); tracks that fail wait for more
-views and are retried when they have grown by :attr:`GraphConfig.retry_growth`; a track not
-observed for :attr:`GraphConfig.track_end_frames` frames is tried at once with all its views,
-and every track that grew since its last attempt once more at the end of the log
+views and are retried when they have grown by :attr:`GraphConfig.retry_growth`; optionally
+(:attr:`GraphConfig.ended_track_attempt`) a track not observed for
+:attr:`GraphConfig.track_end_frames` frames is tried at once with all its views; every track
+that grew since its last attempt is tried once more at the end of the log
 (:meth:`GraphBuilder.initialise_remaining`, at the converged poses in iSAM2 mode); these last
 attempts use gates tightened by :attr:`GraphConfig.final_attempt_gate_scale`. Tracks that
 never pass are reported by :meth:`GraphBuilder.uninitialised_tracks`.
@@ -142,11 +143,15 @@ class GraphConfig:
     #: the room at σ = 2 px 33 % worse (the added lines sit at the 2° gate); 0.75 kept only a
     #: third of the room's gain.
     final_attempt_gate_scale: float = 0.85
-    #: A track not observed for :attr:`track_end_frames` frames has (for now) ended: if it grew
-    #: since its last attempt it is tried at once, with all its views and the gates of the
-    #: last attempt, so that its line joins the online map when the camera passes it instead
-    #: of at the end of the log (a failure is tried again there, at the converged poses).
-    ended_track_attempt: bool = True
+    #: Opt-in: a track not observed for :attr:`track_end_frames` frames has (for now) ended: if
+    #: it grew since its last attempt it is tried at once, with all its views and the gates of
+    #: the last attempt, so that its line joins the online map when the camera passes it
+    #: instead of at the end of the log (a failure is tried again there, at the converged
+    #: poses). Measured (docs/backend.md, "An attempt when a track ends"): forward corridor,
+    #: landmarks before ``finish()`` 30 → 73 of 77, final maps unchanged within the seeds'
+    #: scatter; but the denser online map makes the iSAM2 updates 1.54–1.65× the point
+    #: pipeline (off: 1.2–1.45×, target 1.5×) and takes ~10 % more time, hence off by default.
+    ended_track_attempt: bool = False
     track_end_frames: int = 3
 
 
