@@ -150,7 +150,7 @@ class GraphConfig:
     #: poses). Measured (docs/backend.md, "An attempt when a track ends"): forward corridor,
     #: landmarks before ``finish()`` 30 → 73 of 77, final maps unchanged within the seeds'
     #: scatter; but the denser online map makes the iSAM2 updates 1.54–1.65× the point
-    #: pipeline (off: 1.2–1.45×, target 1.5×) and takes ~10 % more time, hence off by default.
+    #: pipeline (off: 1.2–1.49×, target 1.5×) and takes ~10 % more time, hence off by default.
     ended_track_attempt: bool = False
     track_end_frames: int = 3
 
