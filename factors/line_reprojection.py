@@ -85,6 +85,9 @@ DEFAULT_DEGENERATE_RESIDUAL_PX = 1.0e3
 #: Default relative tolerance of the collapse test (see the module docstring).
 DEFAULT_DEGENERACY_TOL = 1.0e-9
 
+#: Above this many slots read at once, their cache columns are written in one numpy call.
+_FEW_SLOTS = 8
+
 # Cache levels of a factor's row.
 _STALE, _ERROR, _JACOBIANS = 0, 1, 2
 
@@ -543,86 +546,6 @@ class LineReprojectionBatch:
         state = self._session
         return state[1] if values is state[0] else 0
 
-    def _read_poses(self, values: gtsam.Values, which=None) -> tuple[np.ndarray, np.ndarray]:
-        """Read the pose slots ``which`` (default: all) from ``values``.
-
-        Returns (present, changed) masks over all slots.
-        """
-        present = np.zeros(len(self._pose_keys), dtype=bool)
-        found, slots, matrices = [], [], []
-        pose_obj, pose_keys = self._pose_obj, self._pose_keys
-        verified, session = self._pose_verified, self._verifying(values)
-        for slot in range(len(pose_keys)) if which is None else which:
-            key = pose_keys[slot]
-            try:
-                world_T_camera = values.atPose3(key)
-            except RuntimeError:  # absent from these values, or not a Pose3 there
-                continue
-            found.append(slot)
-            verified[slot] = session
-            cached = pose_obj[slot]
-            if cached is not None and world_T_camera.equals(cached, 0.0):
-                continue  # the slot's columns hold exactly this pose
-            pose_obj[slot] = world_T_camera  # the cache now holds these values
-            slots.append(slot)
-            matrices.append(world_T_camera.matrix())
-        present[found] = True
-        if slots:
-            matrices = np.array(matrices)
-            rows = np.concatenate((matrices[:, :3, :3].reshape(-1, 9), matrices[:, :3, 3]), axis=1)
-        else:
-            rows = np.empty((0, POSE_ROWS))
-        return present, self._store_changed(self._pose_columns.view, present, slots, rows)
-
-    def _read_lines(self, values: gtsam.Values, which=None) -> tuple[np.ndarray, np.ndarray]:
-        """Read the line slots ``which`` (default: all; U and W) from ``values``.
-
-        Returns (present, changed) masks over all slots.
-        """
-        present = np.zeros(len(self._line_keys), dtype=bool)
-        found, slots, u_matrices, cos_sin = [], [], [], []
-        u_obj, w_obj, line_keys = self._u_obj, self._w_obj, self._line_keys
-        verified, session = self._line_verified, self._verifying(values)
-        for slot in range(len(line_keys)) if which is None else which:
-            u_key, w_key = line_keys[slot]
-            try:
-                U = values.atRot3(u_key)
-                W = values.atRot2(w_key)
-            except RuntimeError:
-                continue
-            found.append(slot)
-            verified[slot] = session
-            cached_u, cached_w = u_obj[slot], w_obj[slot]
-            if (cached_u is not None and U.equals(cached_u, 0.0)
-                    and W.equals(cached_w, 0.0)):
-                continue  # the slot's columns hold exactly this line
-            u_obj[slot] = U
-            w_obj[slot] = W
-            slots.append(slot)
-            u_matrices.append(U.matrix())
-            cos_sin.append((W.c(), W.s()))
-        present[found] = True
-        if slots:
-            rows = np.concatenate((np.array(u_matrices).reshape(-1, 9), np.array(cos_sin)), axis=1)
-        else:
-            rows = np.empty((0, LINE_ROWS))
-        return present, self._store_changed(self._line_columns.view, present, slots, rows)
-
-    @staticmethod
-    def _store_changed(cache: np.ndarray, present: np.ndarray, slots: list[int],
-                       rows: np.ndarray) -> np.ndarray:
-        """Write the ``rows`` read for ``slots`` into the columns of ``cache``; return the changes.
-
-        ``rows`` holds one row per slot; the returned mask is over all slots of ``cache``.
-        """
-        changed = np.zeros_like(present)
-        if slots:
-            differs = np.any(rows.T != cache[:, slots], axis=0)  # NaN columns always differ
-            changed_slots = np.asarray(slots)[differs]
-            cache[:, changed_slots] = rows[differs].T
-            changed[changed_slots] = True
-        return changed
-
     def _refresh(self, values: gtsam.Values, need: int, caller: int) -> None:
         """Bring factor ``caller`` (and others at the same time) up to date with ``values``.
 
@@ -634,8 +557,11 @@ class LineReprojectionBatch:
             self.fresh_refreshes += 1
             self._refresh_fresh(values, need, caller)
             return
-        pose_present, pose_changed = self._read_poses(values)
-        line_present, line_changed = self._read_lines(values)
+        # (a slot read for the first time needs no marking: no factor was computed on it)
+        pose_present, pose_changed = self._masks(
+            len(self._pose_keys), *self._read_pose_slots(values, range(len(self._pose_keys))))
+        line_present, line_changed = self._masks(
+            len(self._line_keys), *self._read_line_slots(values, range(len(self._line_keys))))
         f_pose, f_line = self._f_pose.view, self._f_line.view
         level = np.frombuffer(self._level, dtype=np.int8)  # a view: released on return
         active = self._f_active.view
@@ -675,8 +601,17 @@ class LineReprojectionBatch:
         if need == _JACOBIANS:
             self._drop_computed_fresh()
 
+    @staticmethod
+    def _masks(n: int, present: set[int], changed: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        """Boolean masks over ``n`` slots of the slot sets a ``_read_*_slots`` returns."""
+        present_mask = np.zeros(n, dtype=bool)
+        present_mask[list(present)] = True
+        changed_mask = np.zeros(n, dtype=bool)
+        changed_mask[changed] = True
+        return present_mask, changed_mask
+
     def _read_pose_slots(self, values: gtsam.Values, slots) -> tuple[set[int], list[int]]:
-        """Read the pose ``slots`` into the cache, one by one.
+        """Read the pose ``slots`` from ``values`` into the cache (objects and columns).
 
         Returns the slots present in ``values`` and those read before whose value changed.
         """
@@ -698,8 +633,12 @@ class LineReprojectionBatch:
             pose_obj[slot] = world_T_camera
             read.append(slot)
             matrices.append(world_T_camera.matrix())
-        if read:
-            columns = self._pose_columns.view
+        columns = self._pose_columns.view
+        if len(read) > _FEW_SLOTS:
+            matrices = np.array(matrices)
+            columns[:9, read] = matrices[:, :3, :3].reshape(-1, 9).T
+            columns[9:, read] = matrices[:, :3, 3].T
+        else:  # one numpy call per slot costs less than building the arrays
             for slot, matrix in zip(read, matrices):
                 columns[:9, slot] = matrix[:3, :3].ravel()
                 columns[9:, slot] = matrix[:3, 3]
@@ -729,8 +668,11 @@ class LineReprojectionBatch:
             read.append(slot)
             matrices.append(U.matrix())
             cos_sin.append((W.c(), W.s()))
-        if read:
-            columns = self._line_columns.view
+        columns = self._line_columns.view
+        if len(read) > _FEW_SLOTS:
+            columns[:9, read] = np.array(matrices).reshape(-1, 9).T
+            columns[9:, read] = np.array(cos_sin).T
+        else:
             for slot, matrix, cs in zip(read, matrices, cos_sin):
                 columns[:9, slot] = matrix.ravel()
                 columns[9:, slot] = cs

@@ -461,7 +461,8 @@ class GraphBuilder:
                 records.append(self._line_record(track, obs))
         self._readmit.clear()
 
-        self._last_seen[f] = touched
+        if self.config.ended_track_attempt:
+            self._last_seen[f] = touched  # popped by _ended_tracks k frames later
 
         # New landmarks.
         new_landmarks = []
