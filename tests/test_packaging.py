@@ -48,3 +48,38 @@ def test_built_wheel_contains_the_mapped_subpackages_and_baselines(tmp_path):
                      "linebackend/py.typed"):
         assert required in names, required
     assert not any(n.startswith(("datasets/", "factors/", "tests/")) for n in names)
+
+
+def test_factors_package_exports_the_public_names_of_its_submodules():
+    import inspect
+
+    import linebackend.factors as factors
+    from linebackend.factors import (  # the imports a new user writes first
+        LineReprojectionBatch,
+        custom,
+        keys,
+        line_prior,
+        line_prior_factor,
+        line_reprojection,
+        line_reprojection_factor,
+    )
+
+    assert LineReprojectionBatch is line_reprojection.LineReprojectionBatch
+    assert line_reprojection_factor is line_reprojection.line_reprojection_factor
+    assert line_prior_factor is line_prior.line_prior_factor
+
+    assert len(set(factors.__all__)) == len(factors.__all__)
+    for name in factors.__all__:
+        assert hasattr(factors, name), name
+    for module in (custom, keys, line_prior, line_reprojection):
+        for name, value in vars(module).items():
+            defined_here = getattr(value, "__module__", None) == module.__name__
+            if name.startswith("_") or not defined_here:
+                continue
+            if inspect.isfunction(value) or inspect.isclass(value):
+                assert name in factors.__all__, f"{module.__name__}.{name} is not exported"
+                assert getattr(factors, name) is value
+    namespace: dict = {}
+    exec("from linebackend.factors import *", namespace)
+    assert {"line_reprojection_factor", "LineReprojectionBatch", "line_prior_factor",
+            "pose_key"} <= set(namespace)
