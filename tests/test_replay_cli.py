@@ -105,6 +105,33 @@ def test_replay_batch_uses_the_iteration_timeline(log_files):
     assert timeline_points(out, viz.TRAJECTORY_ESTIMATE, "LineStrips3D:strips", "frame") == {}
 
 
+def test_mode_vocabulary_is_the_pipelines_with_isam_a_deprecated_alias(log_files, capsys):
+    folder, _ = log_files
+    strips = {}
+    for mode in ("isam2", "isam"):
+        out = folder / f"mode_{mode}.rrd"
+        args = ["replay", str(folder / "room.jsonl"), "--rrd", str(out), "--max-frames", "4"]
+        assert main(args + ["--mode", mode]) == 0
+        captured = capsys.readouterr()
+        assert "replay (isam2)" in captured.out
+        assert ("deprecated" in captured.err) == (mode == "isam"), captured.err
+        strips[mode] = timeline_points(out, viz.TRAJECTORY_ESTIMATE, "LineStrips3D:strips", "frame")
+    assert sorted(strips["isam2"]) == list(range(5))
+    assert strips["isam"] == strips["isam2"]  # the alias runs the same replay
+
+
+def test_mode_help_names_the_modes_and_the_deprecated_alias(capsys):
+    from linebackend.commands.replay import ReplayMode
+    from linebackend.pipeline import Mode
+
+    assert {m.value for m in ReplayMode} <= {m.value for m in Mode}
+    assert ReplayMode("isam") is ReplayMode.ISAM2 is ReplayMode.ISAM
+    with pytest.raises(SystemExit):
+        main(["replay", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "{isam2,batch,isam}" in text and "deprecated alias of isam2" in text
+
+
 def test_spawn_without_a_display_saves_and_says_so(log_files, tmp_path, monkeypatch, capsys):
     folder, _ = log_files
     monkeypatch.delenv("DISPLAY", raising=False)

@@ -1,7 +1,7 @@
 """``linebackend replay LOG [--gt GT] --rrd OUT.rrd``: watch the map being built in Rerun.
 
-Replays a segment log through iSAM2 frame by frame (or batch Levenberg–Marquardt with
-``--mode batch``, one step per iteration) and records every step with
+Replays a segment log through iSAM2 frame by frame (``--mode isam2``, the default) or batch
+Levenberg–Marquardt (``--mode batch``, one step per iteration) and records every step with
 :mod:`linebackend.visualization` (what is logged where: ``docs/rerun.md``). Conventions are
 those of the backend: poses T_world_camera, pixels with the origin at the centre of the
 top-left pixel, Plücker lines (d, m = p × d).
@@ -11,16 +11,28 @@ from __future__ import annotations
 
 import argparse
 import enum
+import sys
 from pathlib import Path
 
 from linebackend.errors import LineBackendError
 
+#: Deprecated spelling of ``--mode isam2`` (the replay's own before it took the pipeline's
+#: vocabulary, :class:`linebackend.pipeline.Mode`); still accepted, with a note on stderr.
+DEPRECATED_ISAM = "isam"
+
 
 class ReplayMode(enum.Enum):
-    """Which optimiser is replayed."""
+    """Which optimiser is replayed; values are those of :class:`linebackend.pipeline.Mode`."""
 
-    ISAM = "isam"
+    ISAM2 = "isam2"
     BATCH = "batch"
+    ISAM = "isam2"  # deprecated alias of ISAM2 (the same member)
+
+    @classmethod
+    def _missing_(cls, value):
+        if value == DEPRECATED_ISAM:
+            return cls.ISAM2
+        return None
 
 
 def add_parser(subparsers) -> None:
@@ -36,7 +48,12 @@ def add_parser(subparsers) -> None:
     parser.add_argument("log", metavar="LOG", help="segment log (.jsonl or .jsonl.gz)")
     parser.add_argument("--gt", metavar="GT", default=None, help="ground truth of the log")
     parser.add_argument(
-        "--mode", choices=[m.value for m in ReplayMode], default=ReplayMode.ISAM.value
+        "--mode",
+        choices=[m.value for m in ReplayMode] + [DEPRECATED_ISAM],
+        default=ReplayMode.ISAM2.value,
+        help="isam2: iSAM2, one step per frame (default); batch: batch Levenberg–Marquardt, one "
+        "step per iteration (the modes of `linebackend refine --mode`); "
+        f"'{DEPRECATED_ISAM}' is a deprecated alias of isam2",
     )
     parser.add_argument(
         "--color-by",
@@ -69,6 +86,11 @@ def run(args: argparse.Namespace) -> int:
         )
     else:
         colouring = viz.LineColouring(args.color_by)
+    if args.mode == DEPRECATED_ISAM:
+        print(
+            f"linebackend replay: --mode {DEPRECATED_ISAM} is deprecated, use --mode isam2",
+            file=sys.stderr,
+        )
     mode = ReplayMode(args.mode)
     fallback = Path(args.log).name.split(".")[0] + ".rrd"
     with viz.RerunRecorder(
@@ -79,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         ),
         fallback_path=fallback,
     ) as recorder:
-        if mode is ReplayMode.ISAM:
+        if mode is ReplayMode.ISAM2:
             result = viz.replay_isam(header, frames, recorder, groundtruth, colouring)
             steps = f"{len(result.frames_logged)} frame steps"
         else:
