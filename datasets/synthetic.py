@@ -68,7 +68,8 @@ class SyntheticLog:
         What a segment log file holds (``frames[0]`` has the true pose and no odometry; later
         frames carry the measured odometry and the dead-reckoned pose guess).
     groundtruth
-        True poses per frame and true 3D segments per line id.
+        True poses per frame, true 3D segments per line id, and the label (source line id, −1
+        for a false positive) of every segment row per frame (``source_line_ids``).
     observations
         Per frame, the truth behind each row (source line id, visible lines); row-aligned with
         ``frames[i].segments_px``.
@@ -227,6 +228,11 @@ def simulate(
         lines={
             int(line_id): np.array(segment, dtype=np.float64)
             for line_id, segment in zip(line_ids.tolist(), scene_obj.segments_world, strict=True)
+        },
+        # the label of every written row (the reader's Frame.rows index into these)
+        source_line_ids={
+            index: np.asarray(observed.source_line_ids, dtype=np.int64).copy()
+            for index, observed in enumerate(observations)
         },
     )
     return SyntheticLog(

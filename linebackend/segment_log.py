@@ -45,7 +45,14 @@ One JSON document (gzip when the name ends in ``.gz``)::
      "lines": [{"id": 3, "p": [x, y, z], "q": [x, y, z]}, ...]}
 
 ``poses`` are the true T_world_camera per frame; ``p`` and ``q`` are the world endpoints of the
-true segment of line ``id``.
+true segment of line ``id``. Optional (synthetic logs write it)::
+
+     "source_line_ids": [{"frame": 0, "rows": [3, 3, -1, 7, ...]}, ...]
+
+the label of every segment row of the log *as written* (row ``i`` of ``rows`` is row ``i`` of
+that frame's ``segments``, skipped or not): the id of the true line it was generated from, −1
+for a false positive. A row whose track id differs from its label is a wrong association. The
+reader gives each kept segment its file row (``Frame.rows``) to index these labels.
 
 Writers are atomic (a temporary file in the same directory, then ``os.replace``) and write
 floats with ``repr`` precision, so writing and reading gives back the same numbers exactly.
@@ -470,7 +477,7 @@ class SegmentLogReader:
                 previous_T_current = None
         elif world_T_camera is None and previous_T_current is None:
             raise where.error(f"frame {frame_number} has neither 'pose' nor 'odometry'")
-        track_ids, segments_px = self._parse_segments(
+        track_ids, segments_px, rows = self._parse_segments(
             _require(obj, "segments", "the frame", where), where
         )
         self._last_frame = frame_number
@@ -482,9 +489,12 @@ class SegmentLogReader:
             previous_T_current=previous_T_current,
             track_ids=track_ids,
             segments_px=segments_px,
+            rows=rows,
         )
 
-    def _parse_segments(self, value: Any, where: _Where) -> tuple[np.ndarray, np.ndarray]:
+    def _parse_segments(
+        self, value: Any, where: _Where
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if not isinstance(value, list):
             raise where.error("segments must be a list of [track_id, x1, y1, x2, y2]")
         camera = self.header.camera
@@ -493,6 +503,7 @@ class SegmentLogReader:
         high_y = camera.height - 1 + self.max_outside_px
         ids: list[int] = []
         rows: list[list[float]] = []
+        kept: list[int] = []
         for index, row in enumerate(value):
             what = f"segments[{index}]"
             if not isinstance(row, list) or len(row) != SEGMENT_ROW_LENGTH:
@@ -521,9 +532,10 @@ class SegmentLogReader:
                 continue
             ids.append(track_id)
             rows.append([x1, y1, x2, y2])
+            kept.append(index)
         track_ids = np.array(ids, dtype=np.int64)
         segments_px = np.array(rows, dtype=np.float64).reshape(-1, 4)
-        return track_ids, segments_px
+        return track_ids, segments_px, np.array(kept, dtype=np.int64)
 
 
 def read_segment_log(
@@ -595,12 +607,23 @@ def groundtruth_to_json(gt: GroundTruth) -> dict[str, Any]:
                 "q": [float(v) for v in endpoints[1]],
             }
         )
-    return {
+    doc: dict[str, Any] = {
         "format": GROUNDTRUTH_FORMAT,
         "version": GROUNDTRUTH_VERSION,
         "poses": poses,
         "lines": lines,
     }
+    if gt.source_line_ids is not None:
+        doc["source_line_ids"] = [
+            {
+                "frame": int(frame_number),
+                "rows": [
+                    int(v) for v in np.asarray(gt.source_line_ids[frame_number]).reshape(-1)
+                ],
+            }
+            for frame_number in sorted(gt.source_line_ids)
+        ]
+    return doc
 
 
 def write_groundtruth(path: str | os.PathLike, gt: GroundTruth) -> None:
@@ -614,6 +637,12 @@ def write_groundtruth(path: str | os.PathLike, gt: GroundTruth) -> None:
         yield " ],\n"
         yield ' "lines": [\n'
         yield from _joined(doc["lines"])
+        if "source_line_ids" not in doc:
+            yield " ]}\n"
+            return
+        yield " ],\n"
+        yield ' "source_line_ids": [\n'
+        yield from _joined(doc["source_line_ids"])
         yield " ]}\n"
 
     _atomic_write(Path(path), lines())
@@ -678,4 +707,30 @@ def read_groundtruth(path: str | os.PathLike) -> GroundTruth:
         if p == q:
             raise where.error(f"{what}: line {line_id} has equal endpoints")
         lines[line_id] = np.array([p, q], dtype=np.float64)
-    return GroundTruth(poses=poses, lines=lines)
+    source_line_ids = _source_line_ids(doc.get("source_line_ids"), where)
+    return GroundTruth(poses=poses, lines=lines, source_line_ids=source_line_ids)
+
+
+def _source_line_ids(value: Any, where: _Where) -> dict[int, np.ndarray] | None:
+    """Check and convert the optional ``source_line_ids`` of a ground truth document."""
+    if value is None:
+        return None
+    if not isinstance(value, list):
+        raise where.error("'source_line_ids' must be a list")
+    labels: dict[int, np.ndarray] = {}
+    for index, item in enumerate(value):
+        what = f"source_line_ids[{index}]"
+        if not isinstance(item, dict):
+            raise where.error(f"{what} must be an object")
+        frame_number = _integer(_require(item, "frame", what, where), f"{what}.frame", where)
+        if frame_number in labels:
+            raise where.error(f"{what}: frame {frame_number} repeated")
+        rows = _require(item, "rows", what, where)
+        if not isinstance(rows, list):
+            raise where.error(f"{what}.rows must be a list of line ids")
+        for row, label in enumerate(rows):
+            _integer(label, f"{what}.rows[{row}]", where)
+            if label < UNASSOCIATED_TRACK_ID:
+                raise where.error(f"{what}.rows[{row}]: line id {label} is below −1")
+        labels[frame_number] = np.array(rows, dtype=np.int64)
+    return labels

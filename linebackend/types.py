@@ -62,6 +62,10 @@ class Frame:
 
     ``track_ids`` is an ``(n,)`` int64 array (−1: not associated) and ``segments_px`` an
     ``(n, 4)`` float64 array of endpoints ``[x1, y1, x2, y2]`` in pixels, row-aligned.
+    ``rows`` is an ``(n,)`` int64 array, row-aligned too: the index of each segment in the
+    frame's ``segments`` list of the file (the reader skips some segments, so kept rows can have
+    gaps); ``None`` means ``0 … n−1``. ``(frame, row)`` names an observation
+    (:meth:`row_indices`).
     """
 
     frame: int
@@ -70,6 +74,13 @@ class Frame:
     previous_T_current: gtsam.Pose3 | None
     track_ids: np.ndarray
     segments_px: np.ndarray
+    rows: np.ndarray | None = None
+
+    def row_indices(self) -> np.ndarray:
+        """Return the file row of each segment, ``(n,)`` int64 (``0 … n−1`` if ``rows`` is None)."""
+        if self.rows is None:
+            return np.arange(len(self.track_ids), dtype=np.int64)
+        return np.asarray(self.rows, dtype=np.int64).reshape(-1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,7 +88,12 @@ class GroundTruth:
     """Ground truth of a synthetic log: camera poses per frame and true 3D segments per line id.
 
     ``lines[id]`` is a ``(2, 3)`` array holding the segment's endpoints ``p`` and ``q`` (world).
+    ``source_line_ids`` (optional) labels the log's segments: per frame, an ``(n,)`` int64 array
+    row-aligned with the frame's ``segments`` rows *as written in the log file* (index it with
+    :meth:`Frame.row_indices`), holding the id of the true line each segment was generated from
+    (−1: a false positive). A row whose track id differs from its label is a wrong association.
     """
 
     poses: dict[int, gtsam.Pose3]
     lines: dict[int, np.ndarray]
+    source_line_ids: dict[int, np.ndarray] | None = None
