@@ -25,19 +25,58 @@ Metrics
   ``observed_track_ids``) or, when unknown, every true line id.
 - **Reprojection RMSE** (px): taken from the map stats (inlier observations, computed by the
   pipeline) unless given.
+- **Endpoint error** (m): for each true endpoint (p and q) of a mapped line, the distance to the
+  nearer of the two aligned estimated extent endpoints (``MapLine.endpoints_world``); the median
+  pools both endpoints of every line counted (all mapped lines, or the estimable ones).
+- **Extent excess** (m): per mapped line, ``|extent| − (1.5·|q − p| + 0.3 m)``;
+  ``max_extent_excess_m`` is its maximum over the mapped lines, so ``≤ 0`` means that no
+  mapped extent is longer than 1.5× its true segment + 0.3 m.
+
+With the log (``evaluate_map(…, log=(header, frames))``):
+
+- **Estimable coverage**: the true lines the log determines (:mod:`linebackend.estimability`,
+  the shared note's test) are ``estimable_lines``; ``estimable_coverage`` is the fraction of them
+  that have a map line; ``mapped_not_estimable`` counts map lines whose true line is not
+  estimable (of those, ``mapped_not_estimable_flagged_weak`` carry ``quality == "weak"``);
+  angle, distance and endpoint medians ``*_estimable`` are over the estimable lines mapped, with
+  the same alignment as the other line metrics.
+- **Outliers** (needs the ground truth's ``source_line_ids`` labels): an observation
+  ``(frame, row)`` (``row`` the file row, ``Frame.rows``) with track id ``t ≥ 0`` is a *wrong
+  association* when ``t`` differs from its label, *correct* when equal. It is *in the final
+  map* when ``t`` is a map line's id and ``(frame, row)`` is not in the map stats'
+  ``removed_observations``. ``wrong_associations`` counts the wrong ones,
+  ``wrong_associations_out`` is the fraction of them not in the final map, and
+  ``correct_observations_removed`` the fraction of the correct observations of mapped lines
+  that the map lists as removed. Without labels the wrong-association metrics are NaN/None and
+  "correct" falls back to the geometric test of the estimable note (both endpoints within
+  max(3 px, 4σ) of the true line's projection).
+
+Every log-based field is NaN (``None`` in JSON, and for counts) without the log.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
-from dataclasses import asdict, dataclass
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, replace
 
 import gtsam
 import numpy as np
 
+from linebackend.estimability import (
+    EstimabilityConfig,
+    LineEstimability,
+    ObservationTable,
+    estimable_lines,
+    observation_table,
+)
 from linebackend.map_io import LineMap
-from linebackend.types import GroundTruth
+from linebackend.types import UNASSOCIATED_TRACK_ID, Frame, GroundTruth, SegmentLogHeader
+
+#: Extent acceptance: a mapped extent may be at most this factor times its true length …
+EXTENT_LENGTH_FACTOR = 1.5
+#: … plus this (m).
+EXTENT_LENGTH_SLACK_M = 0.3
 
 
 @dataclass(frozen=True)
@@ -75,6 +114,20 @@ class EvaluationReport:
     lines_observed: int
     lines_estimated_fraction: float
     reprojection_rmse_px: float
+    endpoint_error_m_median: float = math.nan
+    max_extent_excess_m: float = math.nan
+    # with the log (evaluate_map(..., log=...)); NaN / None without it
+    estimable_lines: int | None = None
+    estimable_mapped: int | None = None
+    estimable_coverage: float = math.nan
+    mapped_not_estimable: int | None = None
+    mapped_not_estimable_flagged_weak: int | None = None
+    line_angle_deg_median_estimable: float = math.nan
+    line_dist_m_median_estimable: float = math.nan
+    endpoint_error_m_median_estimable: float = math.nan
+    wrong_associations: int | None = None
+    wrong_associations_out: float = math.nan
+    correct_observations_removed: float = math.nan
 
     def to_json(self) -> dict:
         """Return a JSON-ready dict (NaN becomes ``None``)."""
@@ -170,6 +223,67 @@ def point_line_distance(x: np.ndarray, d: np.ndarray, m: np.ndarray) -> float:
     return float(np.linalg.norm(np.cross(x, d / norm) - np.asarray(m) / norm))
 
 
+def align_to_groundtruth(
+    poses: Mapping[int, gtsam.Pose3], groundtruth: GroundTruth
+) -> tuple[list[int], Alignment]:
+    """Return the ATE alignment ``gt_T_est`` and the (sorted) frames it was computed on.
+
+    Umeyama on the positions, or the chordal rotation mean when the true positions are
+    (nearly) collinear (see the module docstring); identity without common frames.
+    """
+    frames = sorted(f for f in poses if f in groundtruth.poses)
+    if not frames:
+        return frames, Alignment(np.eye(3), np.zeros(3))
+    est_xyz = np.array([np.asarray(poses[f].translation()) for f in frames])
+    gt_xyz = np.array([np.asarray(groundtruth.poses[f].translation()) for f in frames])
+    singular = np.linalg.svd(gt_xyz - gt_xyz.mean(axis=0), compute_uv=False)
+    if len(frames) >= 3 and singular[1] > COLLINEAR_RATIO * singular[0]:
+        return frames, umeyama_alignment(est_xyz, gt_xyz)
+    return frames, rotation_average_alignment(
+        np.array([poses[f].rotation().matrix() for f in frames]),
+        np.array([groundtruth.poses[f].rotation().matrix() for f in frames]),
+        est_xyz,
+        gt_xyz,
+    )
+
+
+def line_errors(
+    lines: Mapping[int, tuple[np.ndarray, np.ndarray]],
+    groundtruth: GroundTruth,
+    alignment: Alignment,
+) -> dict[int, tuple[float, float]]:
+    """``{id: (angle deg, distance m)}`` of the estimated lines that have a true counterpart."""
+    out: dict[int, tuple[float, float]] = {}
+    for line_id, (d, m) in lines.items():
+        if line_id not in groundtruth.lines:
+            continue
+        d_al, m_al = alignment.apply_line(np.asarray(d, float), np.asarray(m, float))
+        p, q = np.asarray(groundtruth.lines[line_id], dtype=float)
+        out[line_id] = (
+            line_angle_deg(d_al, q - p),
+            point_line_distance(0.5 * (p + q), d_al, m_al),
+        )
+    return out
+
+
+def endpoint_errors(
+    endpoints_world: np.ndarray, true_segment: np.ndarray, alignment: Alignment
+) -> tuple[float, float]:
+    """Distance of each true endpoint (p, q) to the nearer aligned estimated extent endpoint."""
+    est = alignment.apply_point(np.asarray(endpoints_world, dtype=float).reshape(2, 3))
+    true = np.asarray(true_segment, dtype=float).reshape(2, 3)
+    dist = np.linalg.norm(true[:, None, :] - est[None, :, :], axis=2).min(axis=1)
+    return float(dist[0]), float(dist[1])
+
+
+def extent_excess_m(endpoints_world: np.ndarray, true_segment: np.ndarray) -> float:
+    """``|extent| − (1.5·|q − p| + 0.3 m)`` of one line (≤ 0: within the acceptance bound)."""
+    est = np.asarray(endpoints_world, dtype=float).reshape(2, 3)
+    true = np.asarray(true_segment, dtype=float).reshape(2, 3)
+    bound = EXTENT_LENGTH_FACTOR * float(np.linalg.norm(true[1] - true[0]))
+    return float(np.linalg.norm(est[1] - est[0])) - (bound + EXTENT_LENGTH_SLACK_M)
+
+
 def evaluate(
     poses: Mapping[int, gtsam.Pose3],
     lines: Mapping[int, tuple[np.ndarray, np.ndarray]],
@@ -184,26 +298,15 @@ def evaluate(
     ``observed_ids`` is the set of line ids that could have been estimated (default: all true
     lines). Estimated lines without a true counterpart are ignored by the line metrics.
     """
-    frames = sorted(f for f in poses if f in groundtruth.poses)
+    frames, alignment = align_to_groundtruth(poses, groundtruth)
     if frames:
         est_xyz = np.array([np.asarray(poses[f].translation()) for f in frames])
         gt_xyz = np.array([np.asarray(groundtruth.poses[f].translation()) for f in frames])
-        singular = np.linalg.svd(gt_xyz - gt_xyz.mean(axis=0), compute_uv=False)
-        if len(frames) >= 3 and singular[1] > COLLINEAR_RATIO * singular[0]:
-            alignment = umeyama_alignment(est_xyz, gt_xyz)
-        else:
-            alignment = rotation_average_alignment(
-                np.array([poses[f].rotation().matrix() for f in frames]),
-                np.array([groundtruth.poses[f].rotation().matrix() for f in frames]),
-                est_xyz,
-                gt_xyz,
-            )
         residual = np.linalg.norm(alignment.apply_point(est_xyz) - gt_xyz, axis=1)
         ate_rmse = float(np.sqrt(np.mean(residual**2)))
         ate_max = float(residual.max())
         ate_sim3 = umeyama_scale_rmse(est_xyz, gt_xyz) if len(frames) >= 3 else math.nan
     else:
-        alignment = Alignment(np.eye(3), np.zeros(3))
         ate_rmse = ate_max = ate_sim3 = math.nan
 
     rpe_t, rpe_r = [], []
@@ -218,17 +321,10 @@ def evaluate(
 
     observed = set(groundtruth.lines) if observed_ids is None else set(observed_ids)
     observed &= set(groundtruth.lines)
-    angles, distances = [], []
-    estimated = 0
-    for line_id, (d, m) in lines.items():
-        if line_id not in groundtruth.lines:
-            continue
-        if line_id in observed:
-            estimated += 1
-        d_al, m_al = alignment.apply_line(np.asarray(d, float), np.asarray(m, float))
-        p, q = np.asarray(groundtruth.lines[line_id], dtype=float)
-        angles.append(line_angle_deg(d_al, q - p))
-        distances.append(point_line_distance(0.5 * (p + q), d_al, m_al))
+    errors = line_errors(lines, groundtruth, alignment)
+    angles = [angle for angle, _ in errors.values()]
+    distances = [distance for _, distance in errors.values()]
+    estimated = sum(1 for line_id in errors if line_id in observed)
     return EvaluationReport(
         poses_matched=len(frames),
         ate_rmse_m=ate_rmse,
@@ -247,17 +343,129 @@ def evaluate(
     )
 
 
-def evaluate_map(line_map: LineMap, groundtruth: GroundTruth) -> EvaluationReport:
-    """Evaluate a :class:`LineMap`.
+def evaluate_map(
+    line_map: LineMap,
+    groundtruth: GroundTruth,
+    log: tuple[SegmentLogHeader, Sequence[Frame]] | None = None,
+    *,
+    estimability: Mapping[int, LineEstimability] | None = None,
+    estimability_config: EstimabilityConfig | None = None,
+) -> EvaluationReport:
+    """Evaluate a :class:`LineMap` (see the module docstring for every metric).
 
-    The observed ids and the reprojection RMSE come from the map's stats when present.
+    The observed ids and the reprojection RMSE come from the map's stats when present. With
+    ``log = (header, frames)`` (the segment log the map was made from) the estimable coverage
+    and the outlier metrics are computed too; ``estimability`` (the result of
+    :func:`linebackend.estimability.estimable_lines` on that log) saves computing it again.
+    The map is read with defaults, so maps without ``quality``, ``in_graph`` or
+    ``stats["removed_observations"]`` work (quality "good", nothing removed).
     """
     observed = line_map.stats.get("observed_track_ids")
     rmse = line_map.stats.get("reprojection_rmse_px")
-    return evaluate(
-        line_map.pose_by_frame(),
+    poses = line_map.pose_by_frame()
+    report = evaluate(
+        poses,
         {line.id: (line.direction, line.moment) for line in line_map.lines},
         groundtruth,
         observed_ids=None if observed is None else [int(i) for i in observed],
         reprojection_rmse_px=math.nan if rmse is None else float(rmse),
     )
+    _, alignment = align_to_groundtruth(poses, groundtruth)
+    mapped = {line.id: line for line in line_map.lines if line.id in groundtruth.lines}
+    endpoint = {
+        line_id: endpoint_errors(line.endpoints_world, groundtruth.lines[line_id], alignment)
+        for line_id, line in mapped.items()
+    }
+    excess = [
+        extent_excess_m(line.endpoints_world, groundtruth.lines[line_id])
+        for line_id, line in mapped.items()
+    ]
+    report = replace(
+        report,
+        endpoint_error_m_median=_percentile([e for pair in endpoint.values() for e in pair], 50),
+        max_extent_excess_m=max(excess) if excess else math.nan,
+    )
+    if log is None:
+        return report
+
+    header, frames = log
+    config = EstimabilityConfig() if estimability_config is None else estimability_config
+    table = observation_table(header, frames, groundtruth, config)
+    if estimability is None:
+        estimability = estimable_lines(header, frames, groundtruth, config, table=table)
+    estimable = {i for i, record in estimability.items() if record.estimable}
+    estimable_mapped = sorted(estimable & set(mapped))
+    not_estimable = [line for line_id, line in mapped.items() if line_id not in estimable]
+    errors = line_errors(
+        {i: (mapped[i].direction, mapped[i].moment) for i in estimable_mapped},
+        groundtruth,
+        alignment,
+    )
+    report = replace(
+        report,
+        estimable_lines=len(estimable),
+        estimable_mapped=len(estimable_mapped),
+        estimable_coverage=len(estimable_mapped) / len(estimable) if estimable else math.nan,
+        mapped_not_estimable=len(not_estimable),
+        mapped_not_estimable_flagged_weak=sum(
+            1 for line in not_estimable if getattr(line, "quality", "good") == "weak"
+        ),
+        line_angle_deg_median_estimable=_percentile([a for a, _ in errors.values()], 50),
+        line_dist_m_median_estimable=_percentile([d for _, d in errors.values()], 50),
+        endpoint_error_m_median_estimable=_percentile(
+            [e for i in estimable_mapped for e in endpoint[i]], 50
+        ),
+    )
+    return replace(report, **_outlier_metrics(line_map, groundtruth, frames, table))
+
+
+def _outlier_metrics(line_map: LineMap, groundtruth: GroundTruth, frames: Sequence[Frame],
+                     table: ObservationTable) -> dict:
+    """``wrong_associations``, ``wrong_associations_out`` and ``correct_observations_removed``."""
+    frame_parts, row_parts, track_parts, label_parts = [], [], [], []
+    labels = groundtruth.source_line_ids
+    for frame in frames:
+        track_ids = np.asarray(frame.track_ids, dtype=np.int64).reshape(-1)
+        rows = frame.row_indices()
+        keep = track_ids != UNASSOCIATED_TRACK_ID
+        frame_parts.append(np.full(int(keep.sum()), frame.frame, dtype=np.int64))
+        row_parts.append(rows[keep])
+        track_parts.append(track_ids[keep])
+        if labels is not None:
+            frame_labels = labels.get(frame.frame)
+            if frame_labels is None or (len(rows) and rows.max() >= len(frame_labels)):
+                raise ValueError(
+                    f"the ground truth's source_line_ids do not cover frame {frame.frame} "
+                    "of the log (another log?)"
+                )
+            label_parts.append(np.asarray(frame_labels, dtype=np.int64)[rows[keep]])
+    frame_idx = np.concatenate(frame_parts) if frame_parts else np.zeros(0, dtype=np.int64)
+    row_idx = np.concatenate(row_parts) if row_parts else np.zeros(0, dtype=np.int64)
+    track = np.concatenate(track_parts) if track_parts else np.zeros(0, dtype=np.int64)
+
+    removed_pairs = np.asarray(line_map.stats.get("removed_observations") or [],
+                               dtype=np.int64).reshape(-1, 2)
+    span = int(max(row_idx.max(initial=-1), removed_pairs[:, 1].max(initial=-1))) + 1
+    removed = np.isin(frame_idx * span + row_idx, removed_pairs[:, 0] * span + removed_pairs[:, 1])
+    on_mapped = np.isin(track, np.array([line.id for line in line_map.lines], dtype=np.int64))
+    in_map = on_mapped & ~removed
+
+    if labels is not None:
+        label = np.concatenate(label_parts) if label_parts else np.zeros(0, dtype=np.int64)
+        wrong = track != label
+        correct = ~wrong
+    else:
+        wrong = None
+        # the geometric test (estimable note, step 1), by (frame, row)
+        correct_keys = table.frame[table.correct] * span + table.row[table.correct]
+        correct = np.isin(frame_idx * span + row_idx, correct_keys)
+
+    def fraction(numerator: np.ndarray, denominator: np.ndarray) -> float:
+        count = int(denominator.sum())
+        return float((numerator & denominator).sum()) / count if count else math.nan
+
+    return {
+        "wrong_associations": None if wrong is None else int(wrong.sum()),
+        "wrong_associations_out": math.nan if wrong is None else fraction(~in_map, wrong),
+        "correct_observations_removed": fraction(removed, correct & on_mapped),
+    }
