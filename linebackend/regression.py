@@ -18,11 +18,8 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing
-import os
 import statistics
 import time
-import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from enum import Enum
@@ -113,11 +110,17 @@ class RegressionCase:
     repeats: int = 1
     mode: str = "isam2"
     scene_size: int | None = None
+    #: further ``ObservationConfig`` fields as ``(name, value)`` pairs, e.g. ``(("miss_rate",
+    #: 0.2),)``; applied last (``linebackend sweep`` grids over them)
+    observation_overrides: tuple[tuple[str, Any], ...] = ()
 
     def to_json(self) -> dict[str, Any]:
-        """Return the case as JSON (the observation kind by its value)."""
+        """Return the case as JSON (observation kind by value; overrides as an object, if any)."""
         out = asdict(self)
         out["observations"] = self.observations.value
+        out.pop("observation_overrides")
+        if self.observation_overrides:
+            out["observation_overrides"] = dict(self.observation_overrides)
         return out
 
 
@@ -126,8 +129,9 @@ def _sweep(prefix: str, base: RegressionCase, **axes: Sequence[Any]) -> list[Reg
     return [replace(base, name=f"{prefix}_{axis}={value}", **{axis: value}) for value in values]
 
 
-#: Seeds per case of the full suite (metrics are their medians).
-FULL_SUITE_SEEDS = 3
+#: Seeds per case of the full suite (metrics are their medians; their scatter sets the
+#: tolerances, :data:`TOLERANCE_RULE`).
+FULL_SUITE_SEEDS = 5
 
 
 def _full_suite() -> list[RegressionCase]:
@@ -153,7 +157,7 @@ def _full_suite() -> list[RegressionCase]:
 
 
 #: Named suites. ``quick`` (one seed per case) is part of the test suite; ``full`` (medians over
-#: three seeds per case) covers every scene type, noise-free and σ = 0.5, 1, 2 px, 0/5/15 % wrong
+#: five seeds per case) covers every scene type, noise-free and σ = 0.5, 1, 2 px, 0/5/15 % wrong
 #: associations, forward motion, LSD on rendered frames, iSAM2 and batch.
 SUITES: dict[str, Callable[[], list[RegressionCase]]] = {
     "quick": lambda: [
@@ -174,6 +178,9 @@ class CaseResult:
     series: dict[str, Any] = field(default_factory=dict)
     error: str | None = None
     seconds: float = 0.0
+    #: the metrics of each seed (in seed order) that ``metrics`` are the medians of, when the
+    #: suite ran its seeds one by one (:func:`run_suite`); their scatter sets the tolerances
+    seed_metrics: list[dict[str, float]] = field(default_factory=list)
 
     @property
     def failed(self) -> bool:
@@ -249,6 +256,8 @@ def run_case(case: RegressionCase, rrd_dir: Path | None = None) -> CaseResult:
         config = ObservationConfig(pixel_sigma=case.pixel_sigma, outlier_rate=case.outlier_rate)
     if case.observations is ObservationKind.RENDER:
         config = replace(config, mode=ObservationMode.RENDER)
+    if case.observation_overrides:
+        config = replace(config, **dict(case.observation_overrides))
     per_seed: list[dict[str, float]] = []
     series: dict[str, Any] = {}
     for seed in range(case.seed, case.seed + case.repeats):
@@ -291,108 +300,270 @@ def run_case(case: RegressionCase, rrd_dir: Path | None = None) -> CaseResult:
                       seconds=time.perf_counter() - start)
 
 
-def _worker(case: RegressionCase, runner: Callable[[RegressionCase], CaseResult], conn) -> None:
-    try:
-        result = runner(case)
-    except BaseException:  # noqa: BLE001 - every failure of a case is reported, not raised
-        result = CaseResult(case, error=traceback.format_exc())
-    conn.send(result)
-    conn.close()
-
-
 def run_cases(
     cases: Sequence[RegressionCase],
     jobs: int = 1,
     runner: Callable[[RegressionCase], CaseResult] = run_case,
     progress: Callable[[CaseResult], None] | None = None,
+    executor: Any = None,
 ) -> list[CaseResult]:
-    """Run ``cases`` in worker processes, at most ``jobs`` at once; results in case order.
+    """Run ``cases``, each in a process of its own; results in case order.
 
-    A worker that dies without an answer (a segfault, ``os._exit``) gives a failed result with
-    its exit code; the other cases still run.
+    ``executor`` (:mod:`linebackend.executors`: local worker processes or a Dask cluster)
+    defaults to :class:`~linebackend.executors.LocalExecutor` with at most ``jobs`` processes at
+    once. A case whose process dies without an answer (a segfault, ``os._exit``) gives a failed
+    result with its exit code; the other cases still run. ``progress`` sees each result as its
+    case finishes.
     """
-    context = multiprocessing.get_context("fork" if os.name == "posix" else "spawn")
-    pending = list(enumerate(cases))
-    running: dict[int, tuple[Any, Any, float]] = {}
+    from linebackend.executors import LocalExecutor
+
+    executor = executor if executor is not None else LocalExecutor(jobs)
     results: dict[int, CaseResult] = {}
-    while pending or running:
-        while pending and len(running) < max(1, jobs):
-            index, case = pending.pop(0)
-            receiver, sender = context.Pipe(duplex=False)
-            process = context.Process(target=_worker, args=(case, runner, sender), daemon=True)
-            process.start()
-            sender.close()
-            running[index] = (process, receiver, time.perf_counter())
-        ready = multiprocessing.connection.wait([r for _, r, _ in running.values()])
-        for index in [i for i, (_, r, _) in running.items() if r in ready]:
-            process, receiver, started = running.pop(index)
-            try:
-                result = receiver.recv()
-            except EOFError:
-                process.join()
-                result = CaseResult(cases[index], error=f"worker process died with exit code "
-                                    f"{process.exitcode} (a crash outside Python?)")
-            process.join()
-            result.seconds = result.seconds or time.perf_counter() - started
-            results[index] = result
-            if progress is not None:
-                progress(result)
+    for index, result in executor.as_completed(list(cases), runner):
+        results[index] = result
+        if progress is not None:
+            progress(result)
     return [results[i] for i in range(len(cases))]
 
 
+def split_seeds(case: RegressionCase) -> list[RegressionCase]:
+    """One single-seed case per seed of ``case`` (same name; ``repeats`` = 1)."""
+    return [replace(case, seed=seed, repeats=1)
+            for seed in range(case.seed, case.seed + max(1, case.repeats))]
+
+
+def merge_seeds(case: RegressionCase, seed_results: Sequence[CaseResult]) -> CaseResult:
+    """Merge the results of the seeds of ``case``: metric medians, the first seed's series.
+
+    The same medians as :func:`run_case` over the seeds, plus ``seed_metrics`` (the scatter the
+    baseline tolerances come from). A case fails when any of its seeds failed.
+    """
+    seconds = sum(r.seconds for r in seed_results)
+    failed = [r for r in seed_results if r.failed]
+    if failed:
+        error = "\n".join(f"seed {r.case.seed}: {r.error}" for r in failed)
+        return CaseResult(case, error=error, seconds=seconds)
+    names: list[str] = []
+    for result in seed_results:
+        names += [name for name in result.metrics if name not in names]
+    seed_metrics = [{name: r.metrics.get(name, math.nan) for name in names}
+                    for r in seed_results]
+    metrics = {name: _median([m[name] for m in seed_metrics]) for name in names}
+    return CaseResult(case, metrics=metrics, series=dict(seed_results[0].series),
+                      seconds=seconds, seed_metrics=seed_metrics)
+
+
 # -- baselines -------------------------------------------------------------------------------------
+
+#: k of the tolerance rule below.
+SCATTER_K = 1.0
+
+#: How a baseline's tolerance follows from the seed scatter (stored in every baseline file).
+TOLERANCE_RULE = (
+    "A metric regresses when it is worse than its baseline (the median over the case's seeds) "
+    "by more than the slack. slack = the widest of: the default tolerance of the metric "
+    "(METRIC_TOLERANCES: relative·|baseline| + absolute); k·(p90 − p10) of the per-seed values "
+    "(k = SCATTER_K = 1; percentiles by linear interpolation over the finite values; needs "
+    "≥ 2 seeds); a hand-set exception of the case (CASE_TOLERANCES, with its reason).")
+
+#: The reason of each exception in :data:`CASE_TOLERANCES` (stored with it in the baselines).
+CASE_TOLERANCE_REASONS: dict[str, str] = {
+    "corridor_noise_free": "the line distance median is bimodal (1.4-1.6 mm or 3.0-3.3 mm), "
+                           "flipped by relative perturbations of 1e-15 of the residuals (other "
+                           "BLAS builds, reordered floating point); the slack covers both modes",
+}
+
 
 def baseline_path(suite: str, directory: Path = BASELINE_DIR) -> Path:
     """Where the baselines of ``suite`` are stored."""
     return directory / f"{suite}.json"
 
 
-def read_baselines(path: Path) -> dict[str, dict[str, float]]:
-    """Case name → metric → baseline value (empty when the file does not exist)."""
+def _percentile(values: Sequence[float], q: float) -> float:
+    """Percentile ``q`` (0-100) by linear interpolation (numpy's default method)."""
+    ordered = sorted(values)
+    position = (len(ordered) - 1) * q / 100.0
+    low = math.floor(position)
+    high = min(low + 1, len(ordered) - 1)
+    return ordered[low] + (ordered[high] - ordered[low]) * (position - low)
+
+
+def seed_scatter(values: Sequence[float]) -> tuple[float, float] | None:
+    """``(p10, p90)`` of the finite per-seed ``values``; ``None`` with fewer than two."""
+    finite = [float(v) for v in values if math.isfinite(v)]
+    if len(finite) < 2:
+        return None
+    return _percentile(finite, 10.0), _percentile(finite, 90.0)
+
+
+def _slack(tolerance: Tolerance, baseline: float) -> float:
+    return tolerance.relative * abs(baseline) + tolerance.absolute
+
+
+def scatter_tolerance(case: str, metric: str, baseline: float,
+                      seed_values: Sequence[float] = (),
+                      k: float = SCATTER_K) -> tuple[Tolerance, str]:
+    """Return the tolerance of ``metric`` in ``case`` by :data:`TOLERANCE_RULE` and its source.
+
+    The source is ``"default"``, ``"scatter"`` (``k·(p90 − p10)`` of ``seed_values`` is the
+    widest) or ``"case"`` (the hand-set exception is).
+    """
+    default = METRIC_TOLERANCES[metric]
+    candidates = [(default, "default")]
+    scatter = seed_scatter(seed_values)
+    if scatter is not None:
+        candidates.append((Tolerance(default.direction, 0.0, k * (scatter[1] - scatter[0])),
+                           "scatter"))
+    exception = CASE_TOLERANCES.get(case, {}).get(metric)
+    if exception is not None:
+        candidates.append((exception, "case"))
+    if not math.isfinite(baseline):
+        return (exception, "case") if exception is not None else (default, "default")
+    return max(candidates, key=lambda item: _slack(item[0], baseline))
+
+
+def effective_tolerance(case: str, metric: str, baseline: float | None,
+                        stored: Tolerance | None = None) -> Tolerance:
+    """Return the tolerance a comparison uses (the widest at ``baseline`` of three).
+
+    The three: the metric's default, the case's exception (:data:`CASE_TOLERANCES`) and the
+    tolerance ``stored`` with the baseline (version 2 files).
+    """
+    candidates = [METRIC_TOLERANCES[metric]]
+    exception = CASE_TOLERANCES.get(case, {}).get(metric)
+    if exception is not None:
+        candidates.append(exception)
+    if stored is not None and stored.direction is candidates[0].direction:
+        candidates.append(stored)
+    if baseline is None or not math.isfinite(baseline):
+        return tolerance_of(case, metric)
+    return max(candidates, key=lambda t: _slack(t, baseline))
+
+
+def _tolerance_json(tolerance: Tolerance) -> dict[str, Any]:
+    return {"direction": tolerance.direction.value, "relative": tolerance.relative,
+            "absolute": tolerance.absolute}
+
+
+def _json_number(value: float) -> float | None:
+    return None if math.isnan(value) else value
+
+
+def _read_document(path: Path) -> dict[str, Any] | None:
     if not path.exists():
-        return {}
+        return None
     try:
         document = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise LineBackendError(f"{path}: not valid JSON ({exc})") from exc
-    if document.get("format") != "linebackend.baselines" or document.get("version") != 1:
-        raise LineBackendError(f"{path}: not a linebackend.baselines version 1 file")
+    if document.get("format") != "linebackend.baselines" or document.get("version") not in (1, 2):
+        raise LineBackendError(f"{path}: not a linebackend.baselines file of version 1 or 2")
+    return document
+
+
+def read_baselines(path: Path) -> dict[str, dict[str, float]]:
+    """Case name → metric → baseline value (empty when the file does not exist).
+
+    Reads both formats: version 1 (one value per metric) and version 2 (also the per-seed
+    values and a tolerance per case and metric, :func:`read_baseline_tolerances`).
+    """
+    document = _read_document(path)
+    if document is None:
+        return {}
     return {name: {metric: _number(value) for metric, value in entry["metrics"].items()}
             for name, entry in document["cases"].items()}
 
 
+def read_baseline_tolerances(path: Path) -> dict[str, dict[str, Tolerance]]:
+    """Case name → metric → the tolerance stored with the baseline (empty for version 1)."""
+    document = _read_document(path)
+    if document is None:
+        return {}
+    out: dict[str, dict[str, Tolerance]] = {}
+    for name, entry in document["cases"].items():
+        for metric, item in entry.get("tolerances", {}).items():
+            try:
+                tolerance = Tolerance(Direction(item["direction"]), float(item["relative"]),
+                                      float(item["absolute"]))
+            except (KeyError, TypeError, ValueError) as exc:
+                raise LineBackendError(f"{path}: case {name}, metric {metric}: bad tolerance "
+                                       f"({exc})") from exc
+            out.setdefault(name, {})[metric] = tolerance
+    return out
+
+
 def write_baselines(path: Path, suite: str, results: Sequence[CaseResult]) -> None:
-    """Store the metrics of the successful ``results`` as the baselines of ``suite``."""
+    """Store the metrics of the successful ``results`` as the baselines of ``suite``.
+
+    Version 2: per case the medians, the per-seed values (``seed_metrics``, when the results
+    carry them) and per metric the tolerance of :data:`TOLERANCE_RULE` with its source (default,
+    scatter with p10/p90, or a case exception with its reason).
+    """
+    cases: dict[str, Any] = {}
+    for result in results:
+        if result.failed:
+            continue
+        name = result.case.name
+        entry: dict[str, Any] = {
+            "case": result.case.to_json(),
+            "metrics": {k: _json_number(v) for k, v in result.metrics.items()},
+        }
+        if result.seed_metrics:
+            entry["seeds"] = [result.case.seed + i for i in range(len(result.seed_metrics))]
+            entry["seed_metrics"] = {
+                metric: [_json_number(m.get(metric, math.nan)) for m in result.seed_metrics]
+                for metric in result.metrics}
+        tolerances = {}
+        for metric in METRIC_TOLERANCES:
+            if metric not in result.metrics:
+                continue
+            values = [m.get(metric, math.nan) for m in result.seed_metrics]
+            tolerance, source = scatter_tolerance(name, metric, result.metrics[metric], values)
+            item: dict[str, Any] = {**_tolerance_json(tolerance), "source": source}
+            scatter = seed_scatter(values)
+            if scatter is not None:
+                item["p10"], item["p90"] = scatter
+            if source == "case":
+                item["reason"] = CASE_TOLERANCE_REASONS.get(name, "")
+            tolerances[metric] = item
+        entry["tolerances"] = tolerances
+        cases[name] = entry
     document = {
         "format": "linebackend.baselines",
-        "version": 1,
+        "version": 2,
         "suite": suite,
-        "tolerances": {name: {"direction": t.direction.value, "relative": t.relative,
-                              "absolute": t.absolute} for name, t in METRIC_TOLERANCES.items()},
-        "case_tolerances": {case: {name: {"direction": t.direction.value, "relative": t.relative,
-                                          "absolute": t.absolute} for name, t in wider.items()}
+        "tolerance_rule": {"k": SCATTER_K, "text": TOLERANCE_RULE},
+        "tolerances": {name: _tolerance_json(t) for name, t in METRIC_TOLERANCES.items()},
+        "case_tolerances": {case: {name: {**_tolerance_json(t),
+                                          "reason": CASE_TOLERANCE_REASONS.get(case, "")}
+                                   for name, t in wider.items()}
                             for case, wider in CASE_TOLERANCES.items()},
-        "cases": {r.case.name: {"case": r.case.to_json(),
-                                "metrics": {k: None if math.isnan(v) else v
-                                            for k, v in r.metrics.items()}}
-                  for r in results if not r.failed},
+        "cases": cases,
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(path, json.dumps(document, indent=2, sort_keys=True) + "\n")
 
 
 def compare(results: Sequence[CaseResult],
-            baselines: dict[str, dict[str, float]]) -> list[MetricComparison]:
-    """Compare every metric of every successful result with its baseline."""
+            baselines: dict[str, dict[str, float]],
+            tolerances: dict[str, dict[str, Tolerance]] | None = None,
+            ) -> list[MetricComparison]:
+    """Compare every metric of every successful result with its baseline.
+
+    ``tolerances`` are those stored with the baselines (:func:`read_baseline_tolerances`); each
+    comparison uses :func:`effective_tolerance`.
+    """
     comparisons = []
     for result in results:
         if result.failed:
             continue
         stored = baselines.get(result.case.name, {})
+        stored_tolerances = (tolerances or {}).get(result.case.name, {})
         for metric in METRIC_TOLERANCES:
-            tolerance = tolerance_of(result.case.name, metric)
             value = result.metrics.get(metric, math.nan)
             baseline = stored.get(metric)
+            tolerance = effective_tolerance(result.case.name, metric, baseline,
+                                            stored_tolerances.get(metric))
             regressed = baseline is not None and tolerance.regressed(value, float(baseline))
             comparisons.append(MetricComparison(result.case.name, metric, value, baseline,
                                                 regressed))
@@ -401,6 +572,20 @@ def compare(results: Sequence[CaseResult],
 
 # -- the suite -------------------------------------------------------------------------------------
 
+@dataclass(frozen=True)
+class _FirstSeedRecorder:
+    """A runner that saves the Rerun recording of the first seed of each case only."""
+
+    runner: Callable[..., CaseResult]
+    rrd_dir: Path
+    first_seeds: frozenset[tuple[str, int]]
+
+    def __call__(self, case: RegressionCase) -> CaseResult:
+        if (case.name, case.seed) in self.first_seeds:
+            return self.runner(case, rrd_dir=self.rrd_dir)
+        return self.runner(case)
+
+
 def run_suite(
     suite: str,
     jobs: int = 1,
@@ -408,16 +593,34 @@ def run_suite(
     baseline_dir: Path = BASELINE_DIR,
     runner: Callable[[RegressionCase], CaseResult] = run_case,
     progress: Callable[[CaseResult], None] | None = None,
+    executor: Any = None,
+    rrd_dir: Path | None = None,
 ) -> SuiteOutcome:
-    """Run a named suite, compare with (or update) its baselines."""
+    """Run a named suite, compare with (or update) its baselines.
+
+    Every seed of every case is a task of its own (on ``executor``, default local processes);
+    a case's metrics are the medians over its seeds and their scatter goes into the baselines
+    written with ``update_baselines``. ``progress`` sees each seed's result. With ``rrd_dir``,
+    ``runner(case, rrd_dir=…)`` saves the first seed's map of each case as a Rerun recording.
+    """
     if suite not in SUITES:
         raise LineBackendError(f"unknown suite {suite!r}; known: {', '.join(SUITES)}")
     cases = SUITES[suite]()
-    results = run_cases(cases, jobs=jobs, runner=runner, progress=progress)
+    seed_cases = [split_seeds(case) for case in cases]
+    flat = [seed_case for group in seed_cases for seed_case in group]
+    if rrd_dir is not None:
+        runner = _FirstSeedRecorder(runner, Path(rrd_dir),
+                                    frozenset((c.name, c.seed) for c in cases))
+    flat_results = run_cases(flat, jobs=jobs, runner=runner, progress=progress,
+                             executor=executor)
+    results, start = [], 0
+    for case, group in zip(cases, seed_cases):
+        results.append(merge_seeds(case, flat_results[start:start + len(group)]))
+        start += len(group)
     path = baseline_path(suite, baseline_dir)
     if update_baselines:
         write_baselines(path, suite, results)
-    comparisons = compare(results, read_baselines(path))
+    comparisons = compare(results, read_baselines(path), read_baseline_tolerances(path))
     return SuiteOutcome(suite, results, comparisons, path, baselines_updated=update_baselines)
 
 
