@@ -66,6 +66,16 @@ METRIC_TOLERANCES: dict[str, Tolerance] = {
     "line_dist_m_median": Tolerance(Direction.LOWER_IS_BETTER, 0.25, 1e-4),
     "reprojection_rmse_px": Tolerance(Direction.LOWER_IS_BETTER, 0.25, 0.05),
     "lines_estimated_fraction": Tolerance(Direction.HIGHER_IS_BETTER, 0.05, 0.01),
+    # against the lines the log determines (linebackend.estimability; NaN-valued metrics, e.g.
+    # wrong_associations_out of a case without wrong associations, compare equal to NaN)
+    "estimable_coverage": Tolerance(Direction.HIGHER_IS_BETTER, 0.05, 0.01),
+    "line_angle_deg_median_estimable": Tolerance(Direction.LOWER_IS_BETTER, 0.25, 1e-3),
+    "line_dist_m_median_estimable": Tolerance(Direction.LOWER_IS_BETTER, 0.25, 1e-4),
+    "endpoint_error_m_median_estimable": Tolerance(Direction.LOWER_IS_BETTER, 0.25, 1e-3),
+    "mapped_not_estimable": Tolerance(Direction.LOWER_IS_BETTER, 0.25, 3.0),
+    "max_extent_excess_m": Tolerance(Direction.LOWER_IS_BETTER, 0.25, 0.05),
+    "wrong_associations_out": Tolerance(Direction.HIGHER_IS_BETTER, 0.05, 0.02),
+    "correct_observations_removed": Tolerance(Direction.LOWER_IS_BETTER, 0.25, 0.005),
 }
 
 #: Wider tolerances of single cases, each with the measurement behind it.
@@ -239,6 +249,19 @@ def _median(values: list[float]) -> float:
     return float(statistics.median(finite)) if finite else math.nan
 
 
+#: Metrics of :func:`linebackend.evaluation.evaluate_map` with the log, taken as they are.
+_LOG_METRICS = (
+    "estimable_coverage",
+    "line_angle_deg_median_estimable",
+    "line_dist_m_median_estimable",
+    "endpoint_error_m_median_estimable",
+    "mapped_not_estimable",
+    "max_extent_excess_m",
+    "wrong_associations_out",
+    "correct_observations_removed",
+)
+
+
 def run_case(case: RegressionCase, rrd_dir: Path | None = None) -> CaseResult:
     """Simulate, refine and evaluate one case in this process.
 
@@ -264,7 +287,8 @@ def run_case(case: RegressionCase, rrd_dir: Path | None = None) -> CaseResult:
         log = simulate(case.scene, case.trajectory, frames=case.frames, seed=seed,
                        config=config, scene_size=case.scene_size)
         result = refine_frames(log.header, log.frames, RefineConfig(mode=Mode(case.mode)))
-        report_json = evaluate_map(result.line_map, log.groundtruth).to_json()
+        report_json = evaluate_map(result.line_map, log.groundtruth,
+                                   log=(log.header, log.frames)).to_json()
         observed = max(report_json.get("lines_observed", 0), 1)
         per_seed.append({  # a metric without a value (no line estimated) is NaN
             "ate_rmse_m": _number(report_json["ate_rmse_m"]),
@@ -272,6 +296,7 @@ def run_case(case: RegressionCase, rrd_dir: Path | None = None) -> CaseResult:
             "line_dist_m_median": _number(report_json["line_dist_m_median"]),
             "reprojection_rmse_px": _number(result.stats.reprojection_rmse_px),
             "lines_estimated_fraction": float(report_json["lines_estimated"]) / observed,
+            **{name: _number(report_json[name]) for name in _LOG_METRICS},
         })
         if seed != case.seed:
             continue
@@ -628,7 +653,13 @@ def format_table(outcome: SuiteOutcome) -> str:
     """Format a plain-text table: a row per case, each metric with its baseline, a verdict."""
     metrics = list(METRIC_TOLERANCES)
     short = {"ate_rmse_m": "ATE m", "line_angle_deg_median": "angle°", "line_dist_m_median":
-             "dist m", "reprojection_rmse_px": "reproj px", "lines_estimated_fraction": "lines %"}
+             "dist m", "reprojection_rmse_px": "reproj px", "lines_estimated_fraction": "lines %",
+             "estimable_coverage": "estimable %", "line_angle_deg_median_estimable": "angle° est",
+             "line_dist_m_median_estimable": "dist m est",
+             "endpoint_error_m_median_estimable": "endpoint m est",
+             "mapped_not_estimable": "mapped !est", "max_extent_excess_m": "extent+ m",
+             "wrong_associations_out": "wrong out %",
+             "correct_observations_removed": "correct rm %"}
     header = f"{'case':<34}" + "".join(f"{short[m]:>20}" for m in metrics) + f"{'s':>7}  verdict"
     lines = [header, "-" * len(header)]
     by_case: dict[str, dict[str, MetricComparison]] = {}

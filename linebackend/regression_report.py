@@ -1,6 +1,7 @@
 """The report of a regression run: Markdown plus PNG plots (matplotlib, an optional extra).
 
-``write_report(outcome, directory)`` writes ``report.md`` and, when matplotlib is installed
+``write_report(outcome, directory)`` writes ``report.md`` (the table, a section on the coverage
+of the estimable lines and the outlier metrics) and, when matplotlib is installed
 (``pip install "linebackend[report]"``), the plots: error vs pixel noise, error vs outlier rate,
 convergence per iteration (batch cases), per-frame iSAM2 update latency, and a top-down view of
 the true and estimated lines (and trajectories) of every case. Without matplotlib the Markdown
@@ -111,6 +112,41 @@ def _fmt(value: float) -> str:
     return "nan" if math.isnan(value) else f"{value:.4g}"
 
 
+#: Columns of the coverage section: (header, metric, as a percentage).
+_COVERAGE_COLUMNS = (
+    ("estimable lines mapped", "estimable_coverage", True),
+    ("observed lines mapped", "lines_estimated_fraction", True),
+    ("mapped, not estimable", "mapped_not_estimable", False),
+    ("angle median, estimable [°]", "line_angle_deg_median_estimable", False),
+    ("wrong associations out", "wrong_associations_out", True),
+    ("correct observations removed", "correct_observations_removed", True),
+    ("max extent excess [m]", "max_extent_excess_m", False),
+)
+
+
+def _coverage_section(results: list[CaseResult]) -> list[str]:
+    """Markdown table of the estimable coverage and outlier metrics of every case."""
+    md = ["## Coverage of the estimable lines", "",
+          "Estimable: the lines the log determines (`linebackend.estimability`); coverage is "
+          "mapped / estimable. NaN: not measured (no log metrics in the result, or nothing to "
+          "count, e.g. no wrong associations).", "",
+          "| case | " + " | ".join(title for title, _, _ in _COVERAGE_COLUMNS) + " |",
+          "| --- |" + " --- |" * len(_COVERAGE_COLUMNS)]
+    for result in results:
+        if result.failed:
+            continue
+        cells = []
+        for _, metric, percent in _COVERAGE_COLUMNS:
+            value = float(result.metrics.get(metric, math.nan))
+            if percent and math.isfinite(value):
+                cells.append(f"{100.0 * value:.1f} %")
+            else:
+                cells.append(_fmt(value))
+        md.append(f"| {result.case.name} | " + " | ".join(cells) + " |")
+    md.append("")
+    return md
+
+
 def write_report(outcome: SuiteOutcome, directory: str | Path) -> Path:
     """Write ``report.md`` (and PNG plots if matplotlib is available) into ``directory``."""
     directory = Path(directory)
@@ -122,6 +158,7 @@ def write_report(outcome: SuiteOutcome, directory: str | Path) -> Path:
           f"{len(outcome.regressions)} metric regressions; baselines `{outcome.baseline_path}`"
           + (" (updated by this run)" if outcome.baselines_updated else ""), "",
           "```", format_table(outcome), "```", ""]
+    md += _coverage_section(outcome.results)
     if outcome.regressions:
         md += ["## Regressions", "", "| case | metric | value | baseline |",
                "| --- | --- | --- | --- |"]
