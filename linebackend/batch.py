@@ -24,8 +24,9 @@ import gtsam
 import numpy as np
 
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key, values_subset
-from linebackend.graph import CHI2_2DOF, POSE_DOF, FactorKind, GraphBuilder, ObservationState
+from linebackend.graph import CHI2_2DOF, POSE_DOF, GraphBuilder
 from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt
+from linebackend.tracks import ObservationState, TrackReason
 
 #: Dimension of the line tangent [θ (3), φ (1)].
 LINE_DOF = 4
@@ -57,7 +58,7 @@ class BatchResult:
     iteration_costs: list[float] = field(default_factory=list)
     outliers_removed: int = 0
     readmitted: int = 0
-    landmarks_dropped: int = 0
+    landmarks_demoted: int = 0
     pose_covariances: dict[int, np.ndarray] = field(default_factory=dict)
     line_covariances: dict[int, np.ndarray] = field(default_factory=dict)
     seconds: float = 0.0
@@ -92,38 +93,32 @@ def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None):
 def _gate(
     builder: GraphBuilder, estimate: gtsam.Values, config: BatchConfig
 ) -> tuple[int, int, int]:
-    removed = readmitted = dropped = 0
-    candidates = [
-        (r.line_id, r.observation, i)
-        for i, r in enumerate(builder.records)
-        if r.active and r.kind is FactorKind.LINE
-    ]
+    """The strict χ² gate with readmission (the iSAM2 runner's rules, through the builder)."""
+    removed = readmitted = demoted = 0
+    candidates = builder.active_line_observations()
     if candidates:
         chi2 = builder.whitened_chi2([(j, o) for j, o, _ in candidates], estimate)
         touched = set()
-        for (line_id, obs, index), value in zip(candidates, chi2, strict=True):
+        for (line_id, _obs, index), value in zip(candidates, chi2, strict=True):
             if value > config.outlier_chi2:
-                builder.deactivate(index)
-                builder.tracks[line_id].states[obs] = ObservationState.REMOVED
+                builder.remove_observation(index)
                 removed += 1
                 touched.add(line_id)
         for line_id in touched:
             if builder.tracks[line_id].active_count() < builder.config.triangulation.min_views:
-                builder.drop_landmark(line_id)
-                dropped += 1
-    pairs = [
-        (j, obs)
-        for j in builder.landmarks()
-        for obs, state in enumerate(builder.tracks[j].states)
-        if state in (ObservationState.REMOVED, ObservationState.REJECTED)
-    ]
+                builder.demote_landmark(line_id, -1, TrackReason.LOST_SUPPORT)
+                demoted += 1
+    pairs = [(j, o) for j, o in builder.excluded_observations() if estimate.exists(line_u_key(j))]
     if pairs:
         chi2 = builder.whitened_chi2(pairs, estimate)
         for (line_id, obs), value in zip(pairs, chi2, strict=True):
-            if value < config.readmit_chi2:
-                builder._line_record(builder.tracks[line_id], obs)
+            track = builder.tracks[line_id]
+            if value < config.readmit_chi2 and track.states[obs] is not ObservationState.DUPLICATE:
+                builder.queue_readmission(line_id, obs)
                 readmitted += 1
-    return removed, readmitted, dropped
+        builder.apply_readmissions()
+        builder.take_replaced()
+    return removed, readmitted, demoted
 
 
 def run_batch(
@@ -141,7 +136,7 @@ def run_batch(
     costs: list[float] = []
     estimate = initial
     iterations = 0
-    removed = readmitted = dropped = 0
+    removed = readmitted = demoted = 0
     initial_error = None
     for round_index in range(config.outlier_rounds + 1):
         graph = active_graph(builder)
@@ -161,7 +156,7 @@ def run_batch(
         if round_index == config.outlier_rounds:
             break
         r, a, d = _gate(builder, estimate, config)
-        removed, readmitted, dropped = removed + r, readmitted + a, dropped + d
+        removed, readmitted, demoted = removed + r, readmitted + a, demoted + d
         if r == 0 and a == 0:
             break
     result = BatchResult(
@@ -172,7 +167,7 @@ def run_batch(
         iteration_costs=costs,
         outliers_removed=removed,
         readmitted=readmitted,
-        landmarks_dropped=dropped,
+        landmarks_demoted=demoted,
     )
     if config.covariances:
         t0 = time.perf_counter()

@@ -19,25 +19,43 @@ factors are:
 
 - a prior on the first pose (the gauge), σ = :attr:`GraphConfig.gauge_sigma`;
 - ``gtsam.BetweenFactorPose3`` from each frame's odometry (σ from the header's
-  ``odometry_sigma``, else :attr:`GraphConfig.default_odometry_sigma`); a frame without
-  odometry gets a weak prior on its pose guess instead, σ from the header's optional field
-  ``pose_sigma`` (else :attr:`GraphConfig.default_pose_sigma`);
-- a line reprojection factor (two signed endpoint distances, px) per inlier observation of an
-  initialised landmark, with σ = the header's ``pixel_sigma`` and a robust kernel
+  ``odometry_sigma``, else :attr:`GraphConfig.default_odometry_sigma`);
+- a frame with a pose guess but no odometry: by the header's ``pose_guess``. Guesses from a
+  front end are dead reckoning (``dead_reckoning``, the default): accurate relative to their
+  neighbours, drifting in absolute terms, so consecutive guesses give a relative constraint
+  (``BetweenFactorPose3`` of guess⁻¹·guess, σ from ``pose_step_sigma``, else
+  :attr:`GraphConfig.default_pose_step_sigma`) and each guess is kept only as a weak anchor
+  (σ = ``pose_sigma`` × :attr:`GraphConfig.pose_anchor_scale`). Independent absolute guesses
+  (``independent``, GPS-like) get a prior each, σ = ``pose_sigma`` (else
+  :attr:`GraphConfig.default_pose_sigma`);
+- a line reprojection factor (two signed endpoint distances, px) per inlier observation of a
+  landmark, with σ = the header's ``pixel_sigma`` and a robust kernel
   (:class:`RobustKernel`, default Huber with k = 2.45 whitened units: the 95 % quantile of
   the norm of a 2-D standard normal, so 95 % of correct observations are treated as Gaussian and
   a wrong association pulls with a bounded, constant force until the gate removes it);
+- optionally a weak prior on each landmark's U and W at its initial value
+  (:attr:`GraphConfig.line_regulariser_sigma`, C++ ``PriorFactorRot3``/``PriorFactorRot2``);
 - optionally a line prior at the triangulated value (:attr:`GraphConfig.line_prior_sigma`).
 
-Landmarks are created by :func:`linebackend.triangulation.triangulate_line` when a track passes
-its gates (the track's views at the current pose estimates); tracks that fail wait for more
-views and are retried when they have grown by :attr:`GraphConfig.retry_growth`; optionally
-(:attr:`GraphConfig.ended_track_attempt`) a track not observed for
-:attr:`GraphConfig.track_end_frames` frames is tried at once with all its views; every track
-that grew since its last attempt is tried once more at the end of the log
-(:meth:`GraphBuilder.initialise_remaining`, at the converged poses in iSAM2 mode); these last
-attempts use gates tightened by :attr:`GraphConfig.final_attempt_gate_scale`. Tracks that
-never pass are reported by :meth:`GraphBuilder.uninitialised_tracks`.
+Tracks
+------
+The track life cycle (pending → landmark → pending again) belongs to
+:class:`linebackend.tracks.TrackBook`; the builder asks it to move tracks. A pending track is
+tried (:func:`linebackend.triangulation.triangulate_line`) when its information has grown: at
+``min_views`` frames, then — with the line of its last attempt as candidate — whenever the
+uncertainty of *all* its views at that line passes the gates (checked each time it grew by
+:attr:`GraphConfig.information_check_growth`; a revisit adds parallax), or without a candidate
+when it grew by :attr:`GraphConfig.retry_growth`. The solve uses at most
+:attr:`GraphConfig.max_triangulation_views` views (one per frame), the uncertainty and
+degeneracy gates the information of all views. Of several segments with one id in a frame, the
+one that fits the line is kept, the others are duplicates (readmitted when they fit better,
+again when the line moves). Optionally (:attr:`GraphConfig.ended_track_attempt`) a track not
+observed for :attr:`GraphConfig.track_end_frames` frames is tried at once; every track that
+grew since its last attempt is tried once more at the end of the log
+(:meth:`GraphBuilder.initialise_remaining`, gates tightened by
+:attr:`GraphConfig.final_attempt_gate_scale`). After the final convergence every track that is
+not a landmark gets a line-only estimate at the final poses when its views support one
+(:meth:`GraphBuilder.line_only_estimates`, flagged weak above the gates), else keeps its reason.
 """
 
 from __future__ import annotations
@@ -56,12 +74,27 @@ from linebackend.factors.line_prior import line_prior_factor
 from linebackend.factors.line_reprojection import LineReprojectionBatch
 from linebackend.geometry import orthonormal_from_plucker, plucker_from_orthonormal
 from linebackend.triangulation import (
+    LineUncertainty,
     TriangulationConfig,
     TriangulationStatus,
     line_reprojection_errors,
+    line_uncertainty,
+    reprojection_errors_px,
     triangulate_line,
+    uncertainty_status,
+)
+from linebackend.tracks import (
+    EXCLUDED_STATES,
+    ObservationState,
+    Track,
+    TrackBook,
+    TrackReason,
+    TrackState,
 )
 from linebackend.types import UNASSOCIATED_TRACK_ID, Frame, SegmentLogHeader
+
+__all__ = ["GraphBuilder", "GraphConfig", "GraphIncrement", "ObservationState", "Track",
+           "TrackState", "TrackReason", "FactorKind", "FactorRecord", "RobustKernel"]
 
 #: Tangent dimension of a Pose3 ([ω, v]).
 POSE_DOF = 6
@@ -98,16 +131,8 @@ class FactorKind(enum.Enum):
     POSE_PRIOR = "pose_prior"
     LINE = "line"
     LINE_PRIOR = "line_prior"
-
-
-class ObservationState(enum.Enum):
-    """State of one observation (segment) of a track."""
-
-    PENDING = "pending"  # the track is not a landmark yet
-    ACTIVE = "active"  # a reprojection factor is in the graph
-    REJECTED = "rejected"  # rejected by the triangulation (may be readmitted)
-    REMOVED = "removed"  # removed by the χ² gate (may be readmitted)
-    DROPPED = "dropped"  # its landmark was dropped
+    LINE_REGULARISER = "line_regulariser"
+    POSE_STEP = "pose_step"
 
 
 @dataclass(frozen=True)
@@ -153,6 +178,28 @@ class GraphConfig:
     #: pipeline (off: 1.2–1.49×, target 1.5×) and takes ~10 % more time, hence off by default.
     ended_track_attempt: bool = False
     track_end_frames: int = 3
+    #: Pose guesses without odometry are dead reckoning (header ``pose_guess``, default
+    #: ``dead_reckoning``): consecutive guesses become a relative constraint with this σ per
+    #: step when the header has no ``pose_step_sigma`` (rad ×3, m ×3; the default odometry σ).
+    default_pose_step_sigma: tuple[float, ...] = (0.01, 0.01, 0.01, 0.05, 0.05, 0.05)
+    #: ... and each guess is kept as a weak absolute anchor, σ = ``pose_sigma`` × this factor.
+    pose_anchor_scale: float = 10.0
+    #: σ (rad) of a weak prior on each landmark's U and W at its initial value (two C++
+    #: factors), so that no landmark can make the linear system singular. Off by default:
+    #: measured on the 80-frame room log (5 % wrong associations) σ = 1 made ``refine`` 1.9×
+    #: slower and the ATE 2.0 cm instead of 1.65 cm; the recovery of the iSAM2 runner handles
+    #: indeterminant systems instead.
+    line_regulariser_sigma: float | None = None
+    #: Retry a pending track when its predicted uncertainty (all views, at its last candidate
+    #: line) passes the gates; the prediction is made again when the track grew by this fraction.
+    information_check_growth: float = 0.2
+    #: Segments farther than this outside the image (px) are skipped and counted.
+    max_outside_px: float = 50.0
+    #: A pending track gets a line-only estimate in the map (flagged weak when over the gates)
+    #: when its uncertainty is within this many times the initialisation gates; beyond, its
+    #: views determine it too weakly to map (reason ``uncertain``), and an information over
+    #: :attr:`TriangulationConfig.degenerate_factor` times the gates is ``degenerate``.
+    line_only_gate_factor: float = 5.0
 
 
 @dataclass(eq=False)
@@ -171,27 +218,6 @@ class FactorRecord:
     batch_index: int = -1
     graph_index: int = -1
     active: bool = True
-
-
-@dataclass(eq=False)
-class Track:
-    """All observations of one track id, and its landmark state."""
-
-    line_id: int
-    frames: list[int] = field(default_factory=list)
-    segments_px: list[np.ndarray] = field(default_factory=list)
-    states: list[ObservationState] = field(default_factory=list)
-    records: list[int] = field(default_factory=list)
-    initialised: bool = False
-    dropped: bool = False
-    last_status: TriangulationStatus | None = None
-    initialised_at_frame: int = -1
-    last_attempt_views: int = 0
-    ended_attempt_views: int = 0
-
-    def active_count(self) -> int:
-        """Count the observations with a factor in the graph."""
-        return sum(1 for s in self.states if s is ObservationState.ACTIVE)
 
 
 @dataclass(eq=False)
@@ -240,8 +266,45 @@ def _sigmas(value: Iterable[float] | None, default: tuple[float, ...]) -> np.nda
     return array
 
 
+class PoseGuessModel(enum.Enum):
+    """How a frame's pose guess (without odometry) relates to its neighbours (header ``pose_guess``)."""
+
+    DEAD_RECKONING = "dead_reckoning"  # accurate relative to the previous guess, drifts
+    INDEPENDENT = "independent"  # each guess on its own (GPS-like), error not correlated
+
+
+@dataclass(frozen=True)
+class LineEstimate:
+    """A line estimated with the poses held fixed (the map's view of a track).
+
+    ``d`` unit direction, ``m = p × d``; ``observations`` the indices of the track's
+    observations it uses; ``uncertainty`` its first-order uncertainty from their information.
+    ``quality`` is ``"good"`` (passes the initialisation's uncertainty gates) or ``"weak"``.
+    """
+
+    line_id: int
+    d: np.ndarray
+    m: np.ndarray
+    observations: tuple[int, ...]
+    uncertainty: LineUncertainty
+    quality: str
+
+
+#: Quality flags of a map line.
+GOOD, WEAK = "good", "weak"
+
+_STATUS_REASON = {
+    TriangulationStatus.TOO_FEW_VIEWS: TrackReason.TOO_FEW_VIEWS,
+    TriangulationStatus.SMALL_ANGLE: TrackReason.DEGENERATE,
+    TriangulationStatus.DEGENERATE: TrackReason.DEGENERATE,
+    TriangulationStatus.UNCERTAIN: TrackReason.UNCERTAIN,
+    TriangulationStatus.LARGE_ERROR: TrackReason.INCONSISTENT,
+    TriangulationStatus.NEGATIVE_DEPTH: TrackReason.INCONSISTENT,
+}
+
+
 class GraphBuilder:
-    """Turns frames into graph increments; owns the tracks and the factor records.
+    """Turns frames into graph increments; owns the factor records, asks the track book to move.
 
     Parameters
     ----------
@@ -294,10 +357,26 @@ class GraphBuilder:
         self.odometry_noise = gtsam.noiseModel.Diagonal.Sigmas(
             _sigmas(header.odometry_sigma, config.default_odometry_sigma)
         )
-        self.pose_prior_noise = gtsam.noiseModel.Diagonal.Sigmas(
-            _sigmas(header.pose_sigma, config.default_pose_sigma)
+        pose_sigmas = _sigmas(header.pose_sigma, config.default_pose_sigma)
+        self.pose_prior_noise = gtsam.noiseModel.Diagonal.Sigmas(pose_sigmas)
+        guess_model = getattr(header, "pose_guess", None) or header.extra.get("pose_guess")
+        try:
+            self.pose_guess_model = PoseGuessModel(guess_model or "dead_reckoning")
+        except ValueError:
+            raise ValueError(
+                f"pose_guess must be 'dead_reckoning' or 'independent', got {guess_model!r}"
+            ) from None
+        step_sigma = getattr(header, "pose_step_sigma", None) or header.extra.get("pose_step_sigma")
+        self.pose_step_noise = gtsam.noiseModel.Diagonal.Sigmas(
+            _sigmas(step_sigma, config.default_pose_step_sigma)
+        )
+        self.pose_anchor_noise = gtsam.noiseModel.Diagonal.Sigmas(
+            pose_sigmas * config.pose_anchor_scale
         )
         self.gauge_noise = gtsam.noiseModel.Isotropic.Sigma(POSE_DOF, config.gauge_sigma)
+        if config.line_regulariser_sigma is not None:
+            self._regulariser_u = gtsam.noiseModel.Isotropic.Sigma(3, config.line_regulariser_sigma)
+            self._regulariser_w = gtsam.noiseModel.Isotropic.Sigma(1, config.line_regulariser_sigma)
         # A σ = 0 log (exact segments) uses the looser `exact_triangulation` gates at the
         # nominal 1 px: the initial line error then comes from the pose estimate only.
         self._triangulation = dataclasses.replace(
@@ -305,23 +384,35 @@ class GraphBuilder:
             pixel_sigma=self.gate_sigma,
         )
         self.records: list[FactorRecord] = []
-        self.tracks: dict[int, Track] = {}
-        self._last_seen: dict[int, list[Track]] = {}  # frame -> tracks observed there
+        self.tracks = TrackBook()
+        self._line_records: dict[int, list[int]] = {}  # line id -> its records (any state)
+        self._last_seen: dict[int, list[Track]] = {}  # frame -> pending tracks observed there
+        self._ended_views: dict[int, int] = {}
         self.frames: list[int] = []
         self.stamps: dict[int, float] = {}
         #: Initial guesses of the poses, ``{frame: world_T_camera}`` (dead reckoning).
         self.initial_poses: dict[int, gtsam.Pose3] = {}
-        #: Triangulated initial lines, ``{id: (d, m)}``.
+        self._guesses: dict[int, gtsam.Pose3] = {}  # the log's pose guesses
+        #: Triangulated initial lines, ``{id: (d, m)}`` (the latest promotion).
         self.initial_lines: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.frames_without_motion_prior = 0
         self.unassociated_segments = 0
+        self.segments_outside_image = 0
+        self.duplicate_segments = 0
         self._readmit: list[tuple[int, int]] = []
+        self._replaced: list[int] = []
+        # pose matrices by frame, valid for one estimate object (iSAM2 makes a new one per step)
+        self._pose_cache_owner: object = object()
+        self._pose_cache: dict[int, np.ndarray] = {}
 
     # -- helpers ---------------------------------------------------------------------------------
 
     def _add_record(self, record: FactorRecord) -> int:
         self.records.append(record)
-        return len(self.records) - 1
+        index = len(self.records) - 1
+        if record.line_id >= 0:
+            self._line_records.setdefault(record.line_id, []).append(index)
+        return index
 
     def _pose(self, frame: int, estimate: gtsam.Values | None) -> gtsam.Pose3:
         key = pose_key(frame)
@@ -351,142 +442,211 @@ class GraphBuilder:
                 batch_index=batch_index,
             )
         )
-        track.states[obs] = ObservationState.ACTIVE
-        track.records[obs] = index
+        self.tracks.set_observation(track, obs, ObservationState.ACTIVE, index)
         return index
+
+    def views(
+        self, track: Track, observations, estimate: gtsam.Values | None,
+        current: tuple[int, gtsam.Pose3] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rotations ``world_R_camera``, centres ``world_t_camera`` and segments of observations.
+
+        Poses from ``estimate`` (else the initial guesses); ``current`` = (frame, pose) overrides
+        one frame (the frame being added).
+        """
+        if estimate is not self._pose_cache_owner:
+            self._pose_cache_owner, self._pose_cache = estimate, {}
+        cache = self._pose_cache
+        matrices = np.empty((len(observations), 4, 4))
+        for i, k in enumerate(observations):
+            f = track.frames[k]
+            if current is not None and f == current[0]:
+                matrices[i] = current[1].matrix()
+                continue
+            matrix = cache.get(f)
+            if matrix is None:
+                matrix = cache[f] = self._pose(f, estimate).matrix()
+            matrices[i] = matrix
+        segments = np.array([track.segments_px[k] for k in observations]).reshape(-1, 4)
+        return matrices[:, :3, :3], matrices[:, :3, 3], segments
+
+    def _inside_image(self, segment: np.ndarray) -> bool:
+        margin = self.config.max_outside_px
+        camera = self.header.camera
+        x, y = segment[0::2], segment[1::2]
+        return bool(
+            np.all(np.isfinite(segment))
+            and np.all((x >= -margin) & (x <= camera.width - 1 + margin))
+            and np.all((y >= -margin) & (y <= camera.height - 1 + margin))
+        )
 
     # -- the main step ---------------------------------------------------------------------------
 
-    def add_frame(self, frame: Frame, estimate: gtsam.Values | None = None) -> GraphIncrement:
-        """Add one frame: its pose (value + motion factor), its observations, new landmarks.
-
-        ``estimate`` holds the current estimate of the earlier poses (iSAM2); without it the
-        builder's own initial guesses are used (batch, odometry-only).
-        """
+    def _motion_factors(
+        self, frame: Frame, estimate: gtsam.Values | None
+    ) -> tuple[list[int], gtsam.Pose3, gtsam.Pose3]:
+        """The frame's motion factors, its initial value and its dead-reckoned guess."""
         records: list[int] = []
-        values = gtsam.Values()
         f = int(frame.frame)
         key = pose_key(f)
         previous = self.frames[-1] if self.frames else None
+
+        def add(kind: FactorKind, factor: gtsam.NonlinearFactor) -> None:
+            records.append(self._add_record(FactorRecord(kind, factor, frame=f)))
+
         if previous is not None and frame.previous_T_current is not None:
             guess = self._pose(previous, estimate).compose(frame.previous_T_current)
             dead_reckoned = self.initial_poses[previous].compose(frame.previous_T_current)
-            records.append(
-                self._add_record(
-                    FactorRecord(
-                        FactorKind.ODOMETRY,
-                        gtsam.BetweenFactorPose3(
-                            pose_key(previous), key, frame.previous_T_current, self.odometry_noise
-                        ),
-                        frame=f,
-                    )
-                )
-            )
+            add(FactorKind.ODOMETRY, gtsam.BetweenFactorPose3(
+                pose_key(previous), key, frame.previous_T_current, self.odometry_noise))
         elif frame.world_T_camera is not None:
             guess = dead_reckoned = frame.world_T_camera
-            if previous is not None:
-                records.append(
-                    self._add_record(
-                        FactorRecord(
-                            FactorKind.POSE_PRIOR,
-                            gtsam.PriorFactorPose3(key, guess, self.pose_prior_noise),
-                            frame=f,
-                        )
-                    )
-                )
+            if previous is not None and self.pose_guess_model is PoseGuessModel.INDEPENDENT:
+                add(FactorKind.POSE_PRIOR,
+                    gtsam.PriorFactorPose3(key, guess, self.pose_prior_noise))
+            elif previous is not None:
+                previous_guess = self._guesses.get(previous)
+                if previous_guess is None:  # the previous frame had odometry only
+                    previous_guess = self.initial_poses[previous]
+                previous_T_current = previous_guess.between(frame.world_T_camera)
+                guess = self._pose(previous, estimate).compose(previous_T_current)
+                add(FactorKind.POSE_STEP, gtsam.BetweenFactorPose3(
+                    pose_key(previous), key, previous_T_current, self.pose_step_noise))
+                add(FactorKind.POSE_PRIOR,
+                    gtsam.PriorFactorPose3(key, frame.world_T_camera, self.pose_anchor_noise))
+            self._guesses[f] = frame.world_T_camera
         elif previous is not None:
             # Neither odometry nor a guess: start from the previous pose, weakly tied to it.
             guess = self._pose(previous, estimate)
             dead_reckoned = self.initial_poses[previous]
             self.frames_without_motion_prior += 1
-            records.append(
-                self._add_record(
-                    FactorRecord(
-                        FactorKind.POSE_PRIOR,
-                        gtsam.BetweenFactorPose3(
-                            pose_key(previous), key, gtsam.Pose3(), self.pose_prior_noise
-                        ),
-                        frame=f,
-                    )
-                )
-            )
+            add(FactorKind.POSE_PRIOR, gtsam.BetweenFactorPose3(
+                pose_key(previous), key, gtsam.Pose3(), self.pose_prior_noise))
         else:
             guess = dead_reckoned = gtsam.Pose3()
         if previous is None:
-            records.append(
-                self._add_record(
-                    FactorRecord(
-                        FactorKind.GAUGE,
-                        gtsam.PriorFactorPose3(key, guess, self.gauge_noise),
-                        frame=f,
-                    )
-                )
-            )
-        values.insert(key, guess)
+            add(FactorKind.GAUGE, gtsam.PriorFactorPose3(key, guess, self.gauge_noise))
+        return records, guess, dead_reckoned
+
+    def add_frame(self, frame: Frame, estimate: gtsam.Values | None = None) -> GraphIncrement:
+        """Add one frame: its pose (value + motion factors), its observations, new landmarks.
+
+        ``estimate`` holds the current estimate of the earlier poses (iSAM2); without it the
+        builder's own initial guesses are used (batch, odometry-only).
+        """
+        values = gtsam.Values()
+        f = int(frame.frame)
+        records, guess, dead_reckoned = self._motion_factors(frame, estimate)
+        values.insert(pose_key(f), guess)
         self.frames.append(f)
         self.stamps[f] = float(frame.stamp)
         self.initial_poses[f] = dead_reckoned
 
-        # Observations.
-        touched: list[Track] = []
-        seen_here: set[int] = set()
-        for track_id, segment in zip(frame.track_ids, frame.segments_px, strict=True):
+        # Observations, grouped by track id (a frame may hold several segments of one id).
+        rows = getattr(frame, "rows", None)
+        by_track: dict[int, list[int]] = {}
+        for index, (track_id, segment) in enumerate(
+            zip(frame.track_ids, frame.segments_px, strict=True)
+        ):
             track_id = int(track_id)
             if track_id == UNASSOCIATED_TRACK_ID or track_id < 0:
                 self.unassociated_segments += 1
                 continue
-            if track_id in seen_here:  # a second segment of the same track in one frame
-                self.unassociated_segments += 1
+            segment = np.asarray(segment, dtype=float)
+            if not self._inside_image(segment):
+                self.segments_outside_image += 1
                 continue
-            seen_here.add(track_id)
-            track = self.tracks.get(track_id)
-            if track is None:
-                track = self.tracks[track_id] = Track(track_id)
-            track.frames.append(f)
-            track.segments_px.append(np.asarray(segment, dtype=float))
-            track.records.append(-1)
-            if track.dropped:
-                track.states.append(ObservationState.DROPPED)
-            elif track.initialised:
-                track.states.append(ObservationState.PENDING)
-                records.append(self._line_record(track, len(track.frames) - 1))
+            row = index if rows is None else int(rows[index])
+            _, obs = self.tracks.observe(track_id, f, row, segment)
+            by_track.setdefault(track_id, []).append(obs)
+        touched: list[Track] = []
+        for track_id, observations in by_track.items():
+            track = self.tracks[track_id]
+            if len(observations) > 1:
+                self.duplicate_segments += len(observations) - 1
+            if track.state is TrackState.LANDMARK:
+                records.extend(self._admit_new(track, observations, estimate, (f, guess)))
             else:
-                track.states.append(ObservationState.PENDING)
                 touched.append(track)
 
         # Readmitted observations (queued by the runner's gate).
-        for line_id, obs in self._readmit:
-            track = self.tracks[line_id]
-            if track.initialised and not track.dropped:
-                records.append(self._line_record(track, obs))
-        self._readmit.clear()
+        records.extend(self.apply_readmissions())
 
         if self.config.ended_track_attempt:
             self._last_seen[f] = touched  # popped by _ended_tracks k frames later
 
         # New landmarks.
         new_landmarks = []
-        for track in touched + self._ended_tracks():
-            n = len(track.frames)
-            # Retry when the track grew by 30 % since the last attempt (at least one view):
-            # a track that never passes costs O(log n) attempts.
-            if track.frames[-1] != f:  # ended (see _ended_tracks): the last attempt's gates
-                track.ended_attempt_views = n
-                records.extend(self._try_initialise(track, f, guess, estimate, values,
-                                                    self._last_attempt_gates()))
-            else:
-                if n < self.config.triangulation.min_views or n < track.last_attempt_views + max(
-                    1, math.ceil(self.config.retry_growth * track.last_attempt_views)
-                ):
-                    continue
-                track.last_attempt_views = n
-                records.extend(self._try_initialise(track, f, guess, estimate, values))
+        for track in touched:
+            if track.state is TrackState.PENDING and self._ready(track, estimate, (f, guess)):
+                records.extend(self._try_initialise(track, f, (f, guess), estimate, values))
+                if track.initialised:
+                    new_landmarks.append(track.line_id)
+        for track in self._ended_tracks():
+            self._ended_views[track.line_id] = len(track)
+            records.extend(self._try_initialise(track, f, (f, guess), estimate, values,
+                                                self._last_attempt_gates()))
             if track.initialised:
                 new_landmarks.append(track.line_id)
         return GraphIncrement(records=records, values=values, new_landmarks=new_landmarks)
 
+    def _admit_new(self, track: Track, observations: list[int], estimate, current) -> list[int]:
+        """Factors for a landmark's new observations; of several in one frame the best fit."""
+        if len(observations) == 1:
+            return [self._line_record(track, observations[0])]
+        line = self._line_of(track.line_id, estimate)
+        if line is None:
+            best = observations[0]
+        else:
+            R, t, segments = self.views(track, observations, estimate, current)  # noqa: N806
+            errors = np.abs(reprojection_errors_px(self.K, R, t, segments, *line)).max(axis=1)
+            best = observations[int(np.argmin(errors))]
+        for obs in observations:
+            if obs != best:
+                self.tracks.set_observation(track, obs, ObservationState.DUPLICATE)
+        return [self._line_record(track, best)]
+
+    def _line_of(self, line_id: int, estimate: gtsam.Values | None):
+        if estimate is not None and estimate.exists(line_u_key(line_id)):
+            return line_from_orthonormal(
+                estimate.atRot3(line_u_key(line_id)), estimate.atRot2(line_w_key(line_id))
+            )
+        return self.initial_lines.get(line_id)
+
+    def _ready(self, track: Track, estimate, current) -> bool:
+        """Whether a pending track should be tried now: its information has grown enough.
+
+        Never tried: at ``min_views`` distinct frames. Tried before with a candidate line:
+        the uncertainty of all its views at that line is predicted (no solve) whenever it
+        grew by :attr:`GraphConfig.information_check_growth`, and it is tried when the
+        prediction passes the gates (a revisit adds parallax). Otherwise (no candidate): when
+        it grew by :attr:`GraphConfig.retry_growth`.
+        """
+        n = len(track)
+        if track.distinct_frames() < self._triangulation.min_views:
+            return False
+        if track.last_attempt_views == 0:
+            return True
+        if track.candidate is not None:
+            step = max(2, math.ceil(self.config.information_check_growth * track.last_check_views))
+            if n < track.last_check_views + step:
+                return False
+            self.tracks.checked(track, n)
+            R, t, segments = self.views(track, range(n), estimate, current)  # noqa: N806
+            d, m = track.candidate
+            fits = np.abs(reprojection_errors_px(self.K, R, t, segments, d, m)).max(axis=1)
+            fits = fits <= self._triangulation.max_reprojection_px
+            if int(fits.sum()) < self._triangulation.min_views:
+                return n >= track.last_attempt_views + max(
+                    1, math.ceil(self.config.retry_growth * track.last_attempt_views))
+            u = line_uncertainty(self.K, R[fits], t[fits], segments[fits], d, m,
+                                 self._triangulation.pixel_sigma)
+            return uncertainty_status(u, self._triangulation) is TriangulationStatus.OK
+        return n >= track.last_attempt_views + max(
+            1, math.ceil(self.config.retry_growth * track.last_attempt_views))
+
     def _ended_tracks(self) -> list[Track]:
-        """Return the tracks that ended now, to be tried once more.
+        """Return the pending tracks that ended now (opt-in), to be tried once more.
 
         Ended: last observed exactly :attr:`GraphConfig.track_end_frames` frames ago, grown
         since the last attempt (and since an earlier end).
@@ -497,10 +657,10 @@ class GraphBuilder:
         then = self.frames[-1 - k]
         ended = []
         for track in self._last_seen.pop(then, []):
-            n = len(track.frames)
-            if (track.frames[-1] == then and not track.initialised and not track.dropped
-                    and n >= self.config.triangulation.min_views
-                    and n > max(track.last_attempt_views, track.ended_attempt_views)):
+            n = len(track)
+            if (track.frames[-1] == then and track.state is TrackState.PENDING
+                    and track.distinct_frames() >= self._triangulation.min_views
+                    and n > max(track.last_attempt_views, self._ended_views.get(track.line_id, 0))):
                 ended.append(track)
         return ended
 
@@ -513,12 +673,12 @@ class GraphBuilder:
         )
 
     def initialise_remaining(self, estimate: gtsam.Values | None = None) -> GraphIncrement:
-        """Retry, with all their views, the tracks that grew since their last attempt.
+        """Retry, with all their views, the pending tracks that grew since their last attempt.
 
         Called once at the end of the log (poses, T_world_camera, from ``estimate``, else the
-        initial guesses): the growth rule of :meth:`add_frame` leaves a track that stopped
-        being observed up to ``retry_growth`` short of its views. The uncertainty gates are
-        scaled by :attr:`GraphConfig.final_attempt_gate_scale`; nothing is tried when
+        initial guesses): the growth rules of :meth:`add_frame` leave a track that stopped
+        being observed short of its views. The uncertainty gates are scaled by
+        :attr:`GraphConfig.final_attempt_gate_scale`; nothing is tried when
         :attr:`GraphConfig.final_attempt` is off. Returns the new landmarks' factors and values.
         """
         records: list[int] = []
@@ -527,79 +687,115 @@ class GraphBuilder:
         gates = self._last_attempt_gates()
         if self.config.final_attempt:
             for track in self.tracks.values():
-                n = len(track.frames)
                 if (
-                    track.initialised
-                    or track.dropped
-                    or n < self.config.triangulation.min_views
-                    or n <= track.last_attempt_views
+                    track.state is not TrackState.PENDING
+                    or track.distinct_frames() < self._triangulation.min_views
+                    or len(track) <= track.last_attempt_views
                 ):
                     continue
-                track.last_attempt_views = n
                 records.extend(self._try_initialise(track, -1, None, estimate, values, gates))
                 if track.initialised:
                     new_landmarks.append(track.line_id)
         return GraphIncrement(records=records, values=values, new_landmarks=new_landmarks)
 
+    def _solve_views(self, track: Track, line=None) -> np.ndarray:
+        """Observations for the solve: one per frame (the best fit of ``line``), subsampled."""
+        by_frame: dict[int, list[int]] = {}
+        for k, f in enumerate(track.frames):
+            by_frame.setdefault(f, []).append(k)
+        chosen = []
+        for observations in by_frame.values():
+            chosen.append(observations[0])
+        chosen = np.array(chosen)
+        if line is not None and len(chosen) < len(track):
+            # several segments in some frames: take the one closest to the line there
+            R, t, segments = self.views(track, range(len(track)), None)  # noqa: N806
+            errors = np.abs(reprojection_errors_px(self.K, R, t, segments, *line)).max(axis=1)
+            chosen = np.array([min(obs, key=lambda k: errors[k]) for obs in by_frame.values()])
+        n = len(chosen)
+        if n > self.config.max_triangulation_views:
+            chosen = chosen[np.unique(
+                np.linspace(0, n - 1, self.config.max_triangulation_views).round().astype(int))]
+        return chosen
+
+    def _assign_observations(
+        self, track: Track, d: np.ndarray, m: np.ndarray, estimate, current
+    ) -> tuple[list[int], list[int]]:
+        """Split a track's observations at the line (d, m): (inliers, the rest).
+
+        Inliers: worst endpoint distance within the gate's ``max_reprojection_px``, one per frame
+        (the best fit); the other segments of such a frame are duplicates.
+        """
+        n = len(track)
+        R, t, segments = self.views(track, range(n), estimate, current)  # noqa: N806
+        errors = np.abs(reprojection_errors_px(self.K, R, t, segments, d, m)).max(axis=1)
+        best: dict[int, int] = {}
+        for k in range(n):
+            f = track.frames[k]
+            if f not in best or errors[k] < errors[best[f]]:
+                best[f] = k
+        inliers = [k for k in best.values() if errors[k] <= self._triangulation.max_reprojection_px]
+        inlier_set = set(inliers)
+        return sorted(inliers), [k for k in range(n) if k not in inlier_set]
+
     def _try_initialise(
         self,
         track: Track,
         current_frame: int,
-        current_pose: gtsam.Pose3 | None,
+        current: tuple[int, gtsam.Pose3] | None,
         estimate: gtsam.Values | None,
         values: gtsam.Values,
         gates: TriangulationConfig | None = None,
     ) -> list[int]:
-        n = len(track.frames)
-        views = np.arange(n)
-        if n > self.config.max_triangulation_views:
-            views = np.unique(
-                np.linspace(0, n - 1, self.config.max_triangulation_views).round().astype(int)
-            )
-        poses = [
-            current_pose
-            if track.frames[i] == current_frame
-            else self._pose(track.frames[i], estimate)
-            for i in views
-        ]
-        rotations = np.array([p.rotation().matrix() for p in poses])
-        centres = np.array([np.asarray(p.translation()) for p in poses])
-        segments = np.array([track.segments_px[i] for i in views])
+        n = len(track)
+        self.tracks.attempted(track, n)
+        gates = self._triangulation if gates is None else gates
+        solve = self._solve_views(track, track.candidate)
+        R_all, t_all, s_all = self.views(track, range(n), estimate, current)  # noqa: N806
         result = triangulate_line(
-            self.K, rotations, centres, segments, self._triangulation if gates is None else gates
+            self.K, R_all[solve], t_all[solve], s_all[solve], gates,
+            information_views=(R_all, t_all, s_all),
         )
-        track.last_status = result.status
         if not result.ok:
+            self.tracks.attempt_failed(track, current_frame, _STATUS_REASON[result.status],
+                                       (result.direction, result.moment))
             return []
-        track.initialised = True
-        track.initialised_at_frame = current_frame
+        inliers, rest = self._assign_observations(
+            track, result.direction, result.moment, estimate, current)
+        if len(inliers) < gates.min_views:
+            self.tracks.attempt_failed(track, current_frame, TrackReason.INCONSISTENT,
+                                       (result.direction, result.moment))
+            return []
+        self.tracks.promote(track, current_frame)
         U, W = orthonormal_from_line(result.direction, result.moment)
         values.insert(line_u_key(track.line_id), U)
         values.insert(line_w_key(track.line_id), W)
         self.initial_lines[track.line_id] = (result.direction, result.moment)
-        rejected = set(int(views[i]) for i in np.flatnonzero(~result.inliers))
-        records = []
-        for obs in range(n):
-            if obs in rejected:
-                track.states[obs] = ObservationState.REJECTED
-            else:
-                records.append(self._line_record(track, obs))
-        if self.config.line_prior_sigma is not None:
-            noise = gtsam.noiseModel.Isotropic.Sigma(LINE_DOF, self.config.line_prior_sigma)
-            records.append(
-                self._add_record(
-                    FactorRecord(
-                        FactorKind.LINE_PRIOR,
-                        line_prior_factor(
-                            line_u_key(track.line_id), line_w_key(track.line_id), U, W, noise
-                        ),
-                        line_id=track.line_id,
-                    )
-                )
-            )
+        records = [self._line_record(track, obs) for obs in inliers]
+        frames_in = {track.frames[k] for k in inliers}
+        for obs in rest:
+            state = (ObservationState.DUPLICATE if track.frames[obs] in frames_in
+                     else ObservationState.REJECTED)
+            self.tracks.set_observation(track, obs, state)
+        records.extend(self._line_priors(track.line_id, U, W))
         return records
 
-    # -- gating support --------------------------------------------------------------------------
+    def _line_priors(self, line_id: int, U: gtsam.Rot3, W: gtsam.Rot2) -> list[int]:  # noqa: N803
+        records = []
+        u_key, w_key = line_u_key(line_id), line_w_key(line_id)
+        if self.config.line_regulariser_sigma is not None:
+            for factor in (gtsam.PriorFactorRot3(u_key, U, self._regulariser_u),
+                           gtsam.PriorFactorRot2(w_key, W, self._regulariser_w)):
+                records.append(self._add_record(
+                    FactorRecord(FactorKind.LINE_REGULARISER, factor, line_id=line_id)))
+        if self.config.line_prior_sigma is not None:
+            noise = gtsam.noiseModel.Isotropic.Sigma(LINE_DOF, self.config.line_prior_sigma)
+            records.append(self._add_record(FactorRecord(
+                FactorKind.LINE_PRIOR, line_prior_factor(u_key, w_key, U, W, noise),
+                line_id=line_id)))
+        return records
+
+    # -- the gate's requests ---------------------------------------------------------------------
 
     def whitened_chi2(self, pairs: list[tuple[int, int]], estimate: gtsam.Values) -> np.ndarray:
         """``|e|²/σ²`` (σ = the gate σ) of observations ``(line_id, obs)`` at ``estimate``."""
@@ -655,9 +851,62 @@ class GraphBuilder:
             )
         )
 
+    def active_line_observations(self) -> list[tuple[int, int, int]]:
+        """``(line_id, obs, record)`` of every active line factor."""
+        return [
+            (r.line_id, r.observation, i)
+            for i, r in enumerate(self.records)
+            if r.active and r.kind is FactorKind.LINE
+        ]
+
+    def excluded_observations(self) -> list[tuple[int, int]]:
+        """``(line_id, obs)`` of the landmarks' rejected, removed and duplicate observations."""
+        return [
+            (j, obs)
+            for j in self.tracks.landmarks()
+            for obs, state in enumerate(self.tracks[j].states)
+            if state in EXCLUDED_STATES
+        ]
+
+    def remove_observation(self, record_index: int) -> None:
+        """The gate removes an active observation: its factor is deactivated (state REMOVED)."""
+        record = self.records[record_index]
+        self.deactivate(record_index)
+        self.tracks.set_observation(self.tracks[record.line_id], record.observation,
+                                    ObservationState.REMOVED)
+
     def queue_readmission(self, line_id: int, obs: int) -> None:
-        """Add observation ``obs`` of ``line_id`` back as a factor in the next increment."""
+        """Add observation ``obs`` of ``line_id`` back as a factor in the next increment.
+
+        A duplicate replaces the active observation of its frame (when it fits better).
+        """
         self._readmit.append((line_id, obs))
+
+    def apply_readmissions(self) -> list[int]:
+        """Turn the queued readmissions into active factor records; returns the new records.
+
+        The replaced observation of a readmitted duplicate is deactivated: the caller removes
+        its factor (:meth:`take_replaced`).
+        """
+        records = []
+        for line_id, obs in self._readmit:
+            track = self.tracks[line_id]
+            if track.state is TrackState.LANDMARK and track.states[obs] in EXCLUDED_STATES:
+                if track.states[obs] is ObservationState.DUPLICATE:
+                    f = track.frames[obs]
+                    for other, state in enumerate(track.states):
+                        if track.frames[other] == f and state is ObservationState.ACTIVE:
+                            self._replaced.append(track.records[other])
+                            self.deactivate(track.records[other])
+                            self.tracks.set_observation(track, other, ObservationState.DUPLICATE)
+                records.append(self._line_record(track, obs))
+        self._readmit.clear()
+        return records
+
+    def take_replaced(self) -> list[int]:
+        """Records deactivated by readmitted duplicates since the last call (to remove)."""
+        replaced, self._replaced = self._replaced, []
+        return replaced
 
     def deactivate(self, record_index: int) -> None:
         """Mark a factor record inactive (removed from the graph)."""
@@ -666,18 +915,112 @@ class GraphBuilder:
         if record.batch_index >= 0:
             self.batch.deactivate(record.batch_index)
 
-    def drop_landmark(self, line_id: int) -> list[int]:
-        """Drop a landmark: deactivate its factors; returns the records that were active."""
-        track = self.tracks[line_id]
+    def demote_landmark(self, line_id: int, frame: int, reason: TrackReason) -> list[int]:
+        """The landmark goes back to pending; returns its records that were active (to remove)."""
         removed = []
-        for index, record in enumerate(self.records):
-            if record.line_id == line_id and record.active:
+        for index in self._line_records.get(line_id, []):
+            if self.records[index].active:
                 self.deactivate(index)
                 removed.append(index)
-        track.states = [ObservationState.DROPPED] * len(track.states)
-        track.dropped = True
-        track.initialised = False
+        self.tracks.demote(self.tracks[line_id], frame, reason)
         return removed
+
+    # -- the end: every track somewhere ----------------------------------------------------------
+
+    def line_estimate(
+        self, line_id: int, estimate: gtsam.Values, pose_values: gtsam.Values | None = None
+    ) -> LineEstimate | None:
+        """A landmark's line at ``estimate`` with its uncertainty (poses fixed) and quality.
+
+        Poses from ``pose_values`` when given, else from ``estimate``.
+        """
+        track = self.tracks[line_id]
+        line = self._line_of(line_id, estimate)
+        if line is None:
+            return None
+        obs = track.observations_in(ObservationState.ACTIVE)
+        if len(obs) < 2:
+            return None
+        R, t, segments = self.views(  # noqa: N806
+            track, obs, estimate if pose_values is None else pose_values)
+        u = line_uncertainty(self.K, R, t, segments, *line, self._triangulation.pixel_sigma)
+        status = uncertainty_status(u, self._triangulation)
+        return LineEstimate(line_id, line[0], line[1], tuple(obs), u,
+                            GOOD if status is TriangulationStatus.OK else WEAK)
+
+    def line_only_estimates(self, estimate: gtsam.Values) -> dict[int, LineEstimate]:
+        """Every pending track a line at the poses of ``estimate``, if its views support one.
+
+        No uncertainty gate (the result carries its uncertainty and a weak flag); tracks whose
+        views are degenerate (motion along the line), too few, or inconsistent get no line and
+        keep that reason (:meth:`TrackBook.reasons`).
+        """
+        factor = self.config.line_only_gate_factor
+        gates = dataclasses.replace(
+            self._triangulation,
+            max_direction_sigma_deg=self._triangulation.max_direction_sigma_deg * factor,
+            max_position_sigma_ratio=self._triangulation.max_position_sigma_ratio * factor,
+            degenerate_factor=self._triangulation.degenerate_factor / factor,
+        )
+        out = {}
+        for track in self.tracks.values():
+            if track.state is not TrackState.PENDING:
+                continue
+            if track.distinct_frames() < self._triangulation.min_views:
+                self.tracks.attempt_failed(track, -1, TrackReason.TOO_FEW_VIEWS, None)
+                continue
+            n = len(track)
+            solve = self._solve_views(track, track.candidate)
+            R_all, t_all, s_all = self.views(track, range(n), estimate)  # noqa: N806
+            result = triangulate_line(self.K, R_all[solve], t_all[solve], s_all[solve], gates,
+                                      information_views=(R_all, t_all, s_all), precheck=False)
+            if not result.ok:
+                self.tracks.attempt_failed(track, -1, _STATUS_REASON[result.status],
+                                           (result.direction, result.moment))
+                continue
+            inliers, _ = self._assign_observations(track, result.direction, result.moment,
+                                                   estimate, None)
+            if len(inliers) < self._triangulation.min_views:
+                self.tracks.attempt_failed(track, -1, TrackReason.INCONSISTENT, None)
+                continue
+            R, t, segments = R_all[inliers], t_all[inliers], s_all[inliers]  # noqa: N806
+            u = line_uncertainty(self.K, R, t, segments, result.direction, result.moment,
+                                 self._triangulation.pixel_sigma)
+            status = uncertainty_status(u, gates)
+            if status is not TriangulationStatus.OK:
+                self.tracks.attempt_failed(track, -1, _STATUS_REASON[status], None)
+                continue
+            status = uncertainty_status(u, self._triangulation)
+            out[track.line_id] = LineEstimate(
+                track.line_id, result.direction, result.moment, tuple(inliers), u,
+                GOOD if status is TriangulationStatus.OK else WEAK)
+        return out
+
+    def line_covariance_world(
+        self, track: Track, observations: list[int], estimate: gtsam.Values,
+        d: np.ndarray, m: np.ndarray,
+    ) -> np.ndarray:
+        """4×4 covariance of the line in the world tangent [θ, φ] of (U, W), poses fixed.
+
+        The inverse of Σ JᵀJ/σ² over ``observations``, J the factor's 2×4 Jacobian w.r.t.
+        (U·Exp(θ), W·R(φ)); ``inf`` entries when singular.
+        """
+        R, t, segments = self.views(track, observations, estimate)  # noqa: N806
+        U, W = orthonormal_from_line(d, m)  # noqa: N806
+        n = len(segments)
+        _, _, e_D_U, e_D_W, _ = line_reprojection_errors(  # noqa: N806
+            R, t, np.broadcast_to(U.matrix(), (n, 3, 3)),
+            np.broadcast_to([W.c(), W.s()], (n, 2)),
+            np.broadcast_to(self._intrinsics, (n, 4)), segments,
+        )
+        jac = np.concatenate([np.asarray(e_D_U).reshape(n, 2, 3),
+                              np.asarray(e_D_W).reshape(n, 2, 1)], axis=2).reshape(-1, LINE_DOF)
+        information = jac.T @ jac / self._triangulation.pixel_sigma**2
+        try:
+            covariance = np.linalg.inv(information)
+        except np.linalg.LinAlgError:
+            return np.full((LINE_DOF, LINE_DOF), np.inf)
+        return 0.5 * (covariance + covariance.T)
 
     # -- reporting -------------------------------------------------------------------------------
 
@@ -686,20 +1029,14 @@ class GraphBuilder:
         return [i for i, r in enumerate(self.records) if r.active]
 
     def landmarks(self) -> list[int]:
-        """Ids of the initialised, not dropped landmarks."""
-        return [j for j, t in self.tracks.items() if t.initialised and not t.dropped]
+        """Ids of the tracks that are landmarks now."""
+        return self.tracks.landmarks()
 
     def uninitialised_tracks(self) -> dict[int, str]:
-        """``{id: reason}`` of tracks seen in ≥ min_views frames that never became landmarks."""
-        need = self.config.triangulation.min_views
-        out = {}
-        for j, track in self.tracks.items():
-            if not track.initialised and not track.dropped and len(track.frames) >= need:
-                status = track.last_status
-                out[j] = "unknown" if status is None else status.value
-        return out
+        """``{id: reason}`` of tracks seen in ≥ min_views frames that are not landmarks."""
+        return self.tracks.reasons(self.config.triangulation.min_views)
 
     def observed_track_ids(self) -> list[int]:
         """Ids of the tracks seen in at least ``min_views`` frames."""
         need = self.config.triangulation.min_views
-        return sorted(j for j, t in self.tracks.items() if len(t.frames) >= need)
+        return sorted(j for j, t in self.tracks.items() if t.distinct_frames() >= need)

@@ -4,25 +4,25 @@ Conventions: poses ``gtsam.Pose3`` T_world_camera (right perturbation, ξ = [ω,
 (U: Rot3, W: Rot2), see :mod:`linebackend.graph`.
 
 Per frame (:meth:`IsamRunner.step`): the :class:`~linebackend.graph.GraphBuilder` makes the
-frame's increment (pose, odometry, reprojection factors, landmarks that passed the gates); one
-``ISAM2.update`` adds it together with the factor removals decided at the previous frame; then
-the **outlier gate** tests the frame's new observations — and, every
-:attr:`IsamConfig.full_gate_every` frames and at the end, every observation — by the χ² of the
-whitened residual, ``|e|²/σ² > outlier_chi2`` (default 13.82, the 99.9 % quantile with 2 degrees of
-freedom: about one correct observation in 1000 is removed). Removed factors leave iSAM2 through
-``removeFactorIndices``. **They can come back**: in a full gate pass a removed (or
-triangulation-rejected) observation whose χ² at the current estimate is below
-``readmit_chi2`` (default 9.21, the 99 % quantile: a stricter threshold, so that an observation
-does not oscillate) is added again as a new factor. A landmark left with fewer than the
-triangulation's ``min_views`` active observations is dropped (all its factors removed; iSAM2
-removes the then unused variables).
+frame's increment (pose, motion factors, reprojection factors, landmarks that passed the gates);
+one ``ISAM2.update`` adds it together with the factor removals decided at the previous frame.
+Then the **online gate** removes only *gross* errors, ``|e|²/σ² > online_outlier_chi2`` (16 ×
+13.82: the estimate is not converged yet, and 10–22 % of correct observations exceed the strict
+threshold there), on the frame's new observations and, every :attr:`IsamConfig.full_gate_every`
+frames, on every observation, where excluded observations (removed, rejected, duplicates) whose
+χ² is below ``readmit_chi2`` (9.21) come back. The **strict gate** (``outlier_chi2`` = 13.82,
+the 99.9 % quantile with 2 degrees of freedom) runs in :meth:`IsamRunner.finish` on the
+converged estimate. A landmark left with fewer than ``min_views`` active observations goes
+**back to pending** (its factors leave iSAM2 at once, iSAM2 removes the unused variables) and is
+triangulated again when its track allows — never dropped for good.
 
 ``IndeterminantLinearSystemException`` (a ``RuntimeError`` "Indeterminate linear system ...
 near variable ... (Symbol: u12)") is prevented by the triangulation gates and, if it still
-happens, caught: the named landmark is dropped with a warning (for a pose: the landmarks new in
-this update are dropped; if that does not help, the pose gets a weak prior, the pose-prior σ,
-at its current estimate), and a fresh ISAM2 is rebuilt from all remaining active factors at the
-last estimate, so nothing else is lost.
+happens, caught: the named landmark goes back to pending
+with a warning (for a pose: the landmarks new in this update; if that does not help, the pose
+gets a weak prior at its current estimate, then its landmarks go back to pending), and a fresh
+ISAM2 is rebuilt from all remaining active factors at the last estimate, so nothing else is
+lost; repeated as often as needed.
 
 At the end (:meth:`IsamRunner.finish`) the removals are applied and the estimate is converged
 by Levenberg–Marquardt on the whole graph (then a few Gauss–Newton steps), because iSAM2 only
@@ -43,9 +43,11 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from linebackend.errors import LineBackendError
 from linebackend.factors.keys import copy_value, line_u_key, line_w_key, values_subset
-from linebackend.graph import CHI2_2DOF, FactorKind, GraphBuilder, ObservationState
+from linebackend.graph import CHI2_2DOF, GraphBuilder
 from linebackend.levenberg_marquardt import LMParams, is_indeterminant, levenberg_marquardt
+from linebackend.tracks import ObservationState, TrackReason, TrackState
 from linebackend.types import Frame
 
 #: GTSAM's rule (``kBatchThreshold`` in ``ISAM2::recalculate``): when the top of the Bayes tree
@@ -54,10 +56,16 @@ from linebackend.types import Frame
 #: linearisations ignored. ``ISAM2Result.batchReorderTriggered`` reports it.
 BATCH_STEP_FRACTION = 0.65
 
-#: The online gate (during the run, on a not yet converged estimate) removes only residuals
-#: this many times the final gate's χ² (default 1: the same threshold; 4× and 16× measured,
-#: see docs/backend.md).
-ONLINE_GATE_FACTOR = 1.0
+#: The online gate (during the run, on a not yet converged estimate) removes only gross errors:
+#: residuals this many times the final gate's χ² (16 × 13.8: |e| > 15 σ). On the not yet
+#: converged estimate 10–22 % of *correct* observations exceed the final χ² at full-gate frames
+#: (measured on a 360-frame warehouse loop); the strict gate runs on the converged estimate in
+#: :meth:`IsamRunner.finish`.
+ONLINE_GATE_FACTOR = 16.0
+
+
+class BackendError(LineBackendError):
+    """The backend could not go on (reported as a one-line error by the command line)."""
 
 _SYMBOL = re.compile(r"Symbol:\s*([A-Za-z])(\d+)")
 
@@ -159,7 +167,8 @@ class IsamRunner:
         self.updates: list[UpdateStats] = []
         self.outliers_removed = 0
         self.readmitted = 0
-        self.landmarks_dropped = 0
+        #: landmarks sent back to pending (lost support, indeterminant systems)
+        self.landmarks_demoted = 0
         self.recoveries = 0
         self.warnings: list[str] = []
         self._pending_removals: list[int] = []
@@ -174,6 +183,7 @@ class IsamRunner:
         start = time.perf_counter()
         increment = self.builder.add_frame(frame, self.estimate)
         graph = increment.graph(self.builder)
+        self._remove_replaced()
         removals = self._pending_removals
         self._pending_removals = []
         linearisations = self.builder.batch.linearisations
@@ -240,6 +250,12 @@ class IsamRunner:
             if not added and self.outliers_removed == removed and self.readmitted == readmitted:
                 break
 
+    def _remove_replaced(self) -> None:
+        for index in self.builder.take_replaced():
+            slot = self.builder.records[index].graph_index
+            if slot >= 0:
+                self._pending_removals.append(slot)
+
     def _initialise_remaining(self) -> bool:
         """Last triangulation attempts, at the converged poses; whether a landmark was added."""
         increment = self.builder.initialise_remaining(self.estimate)
@@ -250,11 +266,8 @@ class IsamRunner:
 
     def _readmit_queued(self) -> None:
         """Turn the queued readmissions into active factor records (picked up by a rebuild)."""
-        for line_id, obs in self.builder._readmit:
-            track = self.builder.tracks[line_id]
-            if track.initialised and not track.dropped:
-                self.builder._line_record(track, obs)
-        self.builder._readmit.clear()
+        self.builder.apply_readmissions()
+        self.builder.take_replaced()  # the rebuild holds exactly the active factors
 
     def _converge(self) -> None:
         """Levenberg–Marquardt on the whole active graph from the estimate, then a fresh ISAM2.
@@ -351,31 +364,52 @@ class IsamRunner:
         return graph
 
     def _recover(self, exc: RuntimeError, new_values: gtsam.Values, new_landmarks) -> None:
-        """Drop the landmark the exception names (or the new ones) and rebuild the ISAM2."""
+        """Demote the landmark the exception names (or the new ones) and rebuild the ISAM2.
+
+        Repeated while the rebuild is still singular: each round sends at least one landmark
+        back to pending or gives a named pose a weak prior, so it ends; the rest of the map is
+        kept. Should nothing be left to try, a :class:`BackendError` (one line) is raised.
+        """
         estimate = gtsam.Values(self.estimate)
         for key in new_values.keys():
             if not estimate.exists(key):
                 copy_value(estimate, key, new_values)
-        for _attempt in range(4):
+        regularised: set[int] = set()
+        limit = 8 + len(self.builder.landmarks()) + len(self.builder.frames)
+        for _attempt in range(limit):
             match = _SYMBOL.search(str(exc))
             victims: list[int] = []
+            what = match.group(0) if match else "?"
             if match and match.group(1) in ("u", "w"):
                 victims = [int(match.group(2))]
             elif new_landmarks:
                 victims = list(new_landmarks)
-            elif match and match.group(1) == "x":
+            elif match and match.group(1) == "x" and int(match.group(2)) not in regularised:
                 # A pose: regularise it weakly at its current estimate (the pose-prior σ).
                 frame = int(match.group(2))
+                regularised.add(frame)
                 key = gtsam.symbol("x", frame)
                 if estimate.exists(key):
                     self.builder.add_pose_regulariser(frame, estimate.atPose3(key))
+            elif match and match.group(1) == "x":
+                # Regularised already: the landmarks seen from that pose go back to pending.
+                frame = int(match.group(2))
+                victims = sorted({r.line_id for r in self.builder.records
+                                  if r.active and r.frame == frame and r.line_id >= 0})
+            if not victims and not (match and match.group(1) == "x"):
+                raise BackendError(f"iSAM2 could not recover from an indeterminant system "
+                                   f"near {what}: nothing left to demote")
+            demoted = []
             for line_id in victims:
-                if line_id in self.builder.tracks and not self.builder.tracks[line_id].dropped:
-                    self.builder.drop_landmark(line_id)
-                    self.landmarks_dropped += 1
+                track = self.builder.tracks.get(line_id)
+                if track is not None and track.state is TrackState.LANDMARK:
+                    self.builder.demote_landmark(line_id, self._current_frame(),
+                                                 TrackReason.INDETERMINANT)
+                    self.landmarks_demoted += 1
+                    demoted.append(line_id)
             message = (
-                f"indeterminant linear system near {match.group(0) if match else '?'}: "
-                f"dropped landmark(s) {victims} and rebuilt iSAM2"
+                f"indeterminant linear system near {what}: landmark(s) {demoted} back to "
+                "pending, iSAM2 rebuilt"
             )
             self.warnings.append(message)
             warnings.warn(message, BackendWarning, stacklevel=3)
@@ -388,61 +422,99 @@ class IsamRunner:
                 if not is_indeterminant(again):
                     raise
                 exc = again
-        raise RuntimeError(f"iSAM2 could not recover from: {exc}")
+        raise BackendError(f"iSAM2 could not recover from an indeterminant system: {exc}")
 
     # -- outlier gate ---------------------------------------------------------------
 
     def _gate(self, records: list[int] | None, readmit: bool, threshold: float) -> None:
-        """χ² gate (remove above ``threshold``) over the line factors in ``records`` (all: None)."""
+        """χ² gate (remove above ``threshold``) over the line factors in ``records`` (all: None).
+
+        A landmark left with fewer than ``min_views`` active observations goes back to pending
+        (:meth:`GraphBuilder.demote_landmark`); its factors leave iSAM2 at once, so that it can
+        be triangulated again. With ``readmit``, excluded observations of landmarks (removed,
+        rejected, duplicates) below ``readmit_chi2`` come back (a duplicate only when it fits
+        better than its frame's active observation).
+        """
         builder = self.builder
         if records is None:
-            candidates = [
-                (r.line_id, r.observation, i)
-                for i, r in enumerate(builder.records)
-                if r.active and r.kind is FactorKind.LINE
-            ]
+            candidates = builder.active_line_observations()
         else:
             candidates = [
                 (builder.records[i].line_id, builder.records[i].observation, i)
                 for i in records
-                if builder.records[i].kind is FactorKind.LINE and builder.records[i].active
+                if builder.records[i].line_id >= 0 and builder.records[i].observation >= 0
+                and builder.records[i].active
             ]
         candidates = [c for c in candidates if self.estimate.exists(line_u_key(c[0]))]
+        demoted = False
         if candidates:
             chi2 = builder.whitened_chi2([(j, o) for j, o, _ in candidates], self.estimate)
             touched = set()
-            for (line_id, obs, index), value in zip(candidates, chi2, strict=True):
+            for (line_id, _obs, index), value in zip(candidates, chi2, strict=True):
                 if value > threshold:
-                    record = builder.records[index]
-                    builder.deactivate(index)
-                    builder.tracks[line_id].states[obs] = ObservationState.REMOVED
-                    if record.graph_index >= 0:
-                        self._pending_removals.append(record.graph_index)
+                    builder.remove_observation(index)
+                    slot = builder.records[index].graph_index
+                    if slot >= 0:
+                        self._pending_removals.append(slot)
                     self.outliers_removed += 1
                     touched.add(line_id)
             need = builder.config.triangulation.min_views
             for line_id in touched:
                 if builder.tracks[line_id].active_count() < need:
-                    for index in builder.drop_landmark(line_id):
-                        slot = builder.records[index].graph_index
-                        if slot >= 0:
-                            self._pending_removals.append(slot)
-                    self.landmarks_dropped += 1
+                    self._demote(line_id, TrackReason.LOST_SUPPORT)
+                    demoted = True
+        if demoted:
+            self._flush_removals()
         if readmit:
-            pairs = []
-            for line_id in builder.landmarks():
-                if not self.estimate.exists(line_u_key(line_id)):
+            self._readmit_fitting()
+
+    def _readmit_fitting(self) -> None:
+        builder = self.builder
+        pairs = [(j, o) for j, o in builder.excluded_observations()
+                 if self.estimate.exists(line_u_key(j))]
+        if not pairs:
+            return
+        # the active observation of each frame holding a duplicate, for the comparison
+        active_of: dict[tuple[int, int], int] = {}
+        for j, o in pairs:
+            track = builder.tracks[j]
+            if track.states[o] is ObservationState.DUPLICATE:
+                f = track.frames[o]
+                for k, state in enumerate(track.states):
+                    if state is ObservationState.ACTIVE and track.frames[k] == f:
+                        active_of[(j, f)] = k
+        rivals = [(j, k) for (j, _f), k in active_of.items()]
+        chi2 = builder.whitened_chi2(pairs + rivals, self.estimate)
+        rival_chi2 = {(j, f): chi2[len(pairs) + i]
+                      for i, ((j, f), _k) in enumerate(active_of.items())}
+        for (line_id, obs), value in zip(pairs, chi2[: len(pairs)], strict=True):
+            if value >= self.config.readmit_chi2:
+                continue
+            track = builder.tracks[line_id]
+            if track.states[obs] is ObservationState.DUPLICATE:
+                rival = rival_chi2.get((line_id, track.frames[obs]))
+                if rival is not None and not value < rival:
                     continue
-                track = builder.tracks[line_id]
-                for obs, state in enumerate(track.states):
-                    if state in (ObservationState.REMOVED, ObservationState.REJECTED):
-                        pairs.append((line_id, obs))
-            if pairs:
-                chi2 = builder.whitened_chi2(pairs, self.estimate)
-                for (line_id, obs), value in zip(pairs, chi2, strict=True):
-                    if value < self.config.readmit_chi2:
-                        builder.queue_readmission(line_id, obs)
-                        self.readmitted += 1
+            builder.queue_readmission(line_id, obs)
+            self.readmitted += 1
+
+    def _demote(self, line_id: int, reason: TrackReason) -> None:
+        for index in self.builder.demote_landmark(line_id, self._current_frame(), reason):
+            slot = self.builder.records[index].graph_index
+            if slot >= 0:
+                self._pending_removals.append(slot)
+        self.landmarks_demoted += 1
+
+    def _current_frame(self) -> int:
+        return self.builder.frames[-1] if self.builder.frames else -1
+
+    def _flush_removals(self) -> None:
+        """Apply the pending removals now (variables left without factors leave iSAM2)."""
+        removals, self._pending_removals = self._pending_removals, []
+        if not removals:
+            return
+        self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], removals, [])
+        self.estimate = self.isam.calculateEstimate()
 
     # -- summaries ------------------------------------------------------------------
 

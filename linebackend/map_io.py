@@ -69,8 +69,13 @@ class MapLine:
     """One estimated line landmark (world frame).
 
     ``direction`` is the unit direction d, ``moment`` the moment m = p × d, ``endpoints_world``
-    a ``(2, 3)`` array of the extent spanned by the observations, ``covariance`` an optional
-    4×4 matrix in the orthonormal tangent [θ (3), φ (1)].
+    a ``(2, 3)`` array of the extent spanned by the views that determine it, ``covariance`` a
+    4×4 matrix in the orthonormal tangent [θ (3), φ (1)] (world frame; from the line's own
+    information with the poses held fixed, or the joint marginal with ``--covariances``).
+    ``quality`` is ``"good"`` (uncertainty within the initialisation gates: direction σ ≤ 2°,
+    position σ ≤ 10 % of its distance) or ``"weak"``; ``in_graph`` says whether the line is a
+    landmark of the final graph (optimised with the poses) or a line-only estimate at the final
+    poses; ``direction_sigma_deg`` and ``position_sigma_m`` summarise its uncertainty.
     """
 
     id: int
@@ -80,6 +85,10 @@ class MapLine:
     observations: int
     inliers: int
     covariance: np.ndarray | None = None
+    quality: str = "good"
+    in_graph: bool = True
+    direction_sigma_deg: float | None = None
+    position_sigma_m: float | None = None
 
     @property
     def endpoints(self) -> np.ndarray:
@@ -165,8 +174,14 @@ def map_to_json(line_map: LineMap) -> dict[str, Any]:
             "observations": int(line.observations),
             "inliers": int(line.inliers),
         }
-        if line.covariance is not None:
+        if line.covariance is not None and np.all(np.isfinite(line.covariance)):
             entry["covariance"] = _finite_list(line.covariance, "line covariance")
+        entry["quality"] = str(line.quality)
+        entry["in_graph"] = bool(line.in_graph)
+        for key in ("direction_sigma_deg", "position_sigma_m"):
+            value = getattr(line, key)
+            if value is not None and math.isfinite(value):
+                entry[key] = float(value)
         lines.append(entry)
     return {
         "format": MAP_FORMAT,
@@ -201,6 +216,20 @@ def _matrix(obj: Any, shape: tuple[int, int], where: str) -> np.ndarray:
     if array.shape != shape or not np.all(np.isfinite(array)):
         raise InputError(f"{where}: expected a finite {shape[0]}×{shape[1]} matrix")
     return array
+
+
+#: The quality flags of a map line.
+LINE_QUALITIES = ("good", "weak")
+
+
+def _quality(value: Any, where: str) -> str:
+    if value not in LINE_QUALITIES:
+        raise InputError(f"{where}: expected one of {LINE_QUALITIES}, got {value!r}")
+    return str(value)
+
+
+def _optional_float(value: Any) -> float | None:
+    return None if value is None else float(value)
 
 
 def map_from_json(obj: Any, source: str = "<map>") -> LineMap:
@@ -254,6 +283,10 @@ def map_from_json(obj: Any, source: str = "<map>") -> LineMap:
                 covariance=None
                 if cov is None
                 else _matrix(cov, (LINE_TANGENT_DIM,) * 2, f"{where}.covariance"),
+                quality=_quality(entry.get("quality", "good"), f"{where}.quality"),
+                in_graph=bool(entry.get("in_graph", True)),
+                direction_sigma_deg=_optional_float(entry.get("direction_sigma_deg")),
+                position_sigma_m=_optional_float(entry.get("position_sigma_m")),
             )
         )
     stats = obj.get("stats", {})

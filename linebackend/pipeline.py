@@ -40,8 +40,8 @@ from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.graph import (
     GraphBuilder,
     GraphConfig,
+    LineEstimate,
     ObservationState,
-    line_from_orthonormal,
     orthonormal_from_line,
 )
 from linebackend.isam import IsamConfig, IsamRunner
@@ -92,10 +92,12 @@ class RefineStats:
     inlier_observations: int
     outliers_removed: int
     readmitted: int
-    landmarks_dropped: int
+    landmarks_demoted: int
     rejected_at_initialisation: int
     unassociated_segments: int
     tracks: int
+    #: tracks seen in ≥ min_views frames that are not in the map at all, by reason
+    #: (degenerate: motion along the line; too_few_views; inconsistent; ...)
     tracks_never_initialised: int
     never_initialised_reasons: dict[str, int]
     never_initialised_track_ids: list[int]
@@ -109,6 +111,14 @@ class RefineStats:
     lm_iterations: int
     stage_seconds: dict[str, float]
     warnings: list[str]
+    #: lines in the map (landmarks + line-only estimates), of them line-only, of them weak
+    lines_in_map: int = 0
+    line_only_lines: int = 0
+    weak_lines: int = 0
+    #: segments sharing a track id with another of the same frame (all candidates; the best
+    #: fit is kept), and segments skipped for lying far outside the image
+    duplicate_segments: int = 0
+    segments_outside_image: int = 0
 
     def to_json(self) -> dict[str, Any]:
         """Return the stats as a JSON-ready dict (non-finite floats become ``None``)."""
@@ -142,6 +152,44 @@ def _mode(value: Mode | str) -> Mode:
         raise InputError(f"unknown mode {value!r} (isam2, batch, odometry)") from None
 
 
+def _extent(builder: GraphBuilder, track, observations, estimate, d, m) -> np.ndarray:
+    """The extent of a line from the observations that determine it (see :mod:`extent`)."""
+    R, t, segments = builder.views(track, observations, estimate)  # noqa: N806
+    try:
+        from linebackend.extent import ExtentConfig, line_extent
+    except ImportError:  # pragma: no cover - until the extent module lands
+        lambdas, _ = endpoint_points_on_line(builder.K, R, t, segments, d, m)
+        lambdas = lambdas[np.isfinite(lambdas)]
+        p0 = np.cross(d, m)
+        if not len(lambdas):
+            return np.array([p0, p0])
+        return np.array([p0 + lambdas.min() * d, p0 + lambdas.max() * d])
+    return line_extent(builder.K, R, t, segments, d, m, ExtentConfig(
+        pixel_sigma=builder.gate_sigma)).endpoints_world
+
+
+def _map_line(builder, track, line: LineEstimate, estimate, covariance, in_graph) -> MapLine | None:
+    d, m = line.d, line.m
+    extent = _extent(builder, track, list(line.observations), estimate, d, m)
+    if covariance is None:
+        covariance = builder.line_covariance_world(track, list(line.observations), estimate, d, m)
+    if not (np.all(np.isfinite(d)) and np.all(np.isfinite(m)) and np.all(np.isfinite(extent))):
+        return None
+    return MapLine(
+        id=track.line_id,
+        direction=d,
+        moment=m,
+        endpoints_world=extent,
+        observations=len(track),
+        inliers=len(line.observations),
+        covariance=covariance,
+        quality=line.quality,
+        in_graph=in_graph,
+        direction_sigma_deg=line.uncertainty.direction_sigma_deg,
+        position_sigma_m=line.uncertainty.position_sigma_m,
+    )
+
+
 def _line_map(
     builder: GraphBuilder,
     estimate: gtsam.Values,
@@ -149,7 +197,13 @@ def _line_map(
     line_covariances: dict[int, np.ndarray],
     stats: dict[str, Any],
     use_initial_lines: bool,
+    line_only: dict[int, LineEstimate] | None = None,
 ) -> LineMap:
+    """The map: poses, the graph's landmarks, and the line-only estimates of the other tracks.
+
+    ``stats["removed_observations"]`` lists, as ``[frame, row]``, the observations of mapped
+    lines that their estimate does not use (removed by the gate, rejected, duplicates).
+    """
     poses = tuple(
         MapPose(
             frame=f,
@@ -159,46 +213,38 @@ def _line_map(
         )
         for f in builder.frames
     )
-    pose_by_frame = {p.frame: p.world_T_camera for p in poses}
     lines = []
+    removed: list[list[int]] = []
     for j in sorted(builder.landmarks()):
+        track = builder.tracks[j]
         if use_initial_lines:
-            d, m = builder.initial_lines[j]
+            values = gtsam.Values()
+            U, W = orthonormal_from_line(*builder.initial_lines[j])
+            values.insert(line_u_key(j), U)
+            values.insert(line_w_key(j), W)
+            line = builder.line_estimate(j, values, pose_values=estimate)
         else:
             if not estimate.exists(line_u_key(j)):
                 continue
-            d, m = line_from_orthonormal(
-                estimate.atRot3(line_u_key(j)), estimate.atRot2(line_w_key(j))
-            )
+            line = builder.line_estimate(j, estimate)
+        if line is None:
+            continue
+        entry = _map_line(builder, track, line, estimate, line_covariances.get(j), True)
+        if entry is None:
+            continue
+        lines.append(entry)
+        used = set(line.observations)
+        removed.extend([track.frames[k], track.rows[k]] for k in range(len(track)) if k not in used)
+    for j, line in sorted((line_only or {}).items()):
         track = builder.tracks[j]
-        inliers = [i for i, s in enumerate(track.states) if s is ObservationState.ACTIVE]
-        if not inliers:
+        entry = _map_line(builder, track, line, estimate, None, False)
+        if entry is None:
             continue
-        rotations = np.array([pose_by_frame[track.frames[i]].rotation().matrix() for i in inliers])
-        centres = np.array(
-            [np.asarray(pose_by_frame[track.frames[i]].translation()) for i in inliers]
-        )
-        segments = np.array([track.segments_px[i] for i in inliers])
-        lambdas, _ = endpoint_points_on_line(builder.K, rotations, centres, segments, d, m)
-        lambdas = lambdas[np.isfinite(lambdas)]
-        p0 = np.cross(d, m)
-        if len(lambdas):
-            extent = np.array([p0 + lambdas.min() * d, p0 + lambdas.max() * d])
-        else:
-            extent = np.array([p0, p0])
-        if not (np.all(np.isfinite(d)) and np.all(np.isfinite(m)) and np.all(np.isfinite(extent))):
-            continue
-        lines.append(
-            MapLine(
-                id=j,
-                direction=d,
-                moment=m,
-                endpoints_world=extent,
-                observations=len(track.frames),
-                inliers=len(inliers),
-                covariance=line_covariances.get(j),
-            )
-        )
+        lines.append(entry)
+        used = set(line.observations)
+        removed.extend([track.frames[k], track.rows[k]] for k in range(len(track)) if k not in used)
+    stats = dict(stats)
+    stats.setdefault("removed_observations", removed)
     return LineMap(poses=poses, lines=tuple(lines), stats=stats)
 
 
@@ -263,7 +309,7 @@ def refine_frames(
         outliers, readmitted, dropped = (
             runner.outliers_removed,
             runner.readmitted,
-            runner.landmarks_dropped,
+            runner.landmarks_demoted,
         )
         warnings_list.extend(runner.warnings)
         stage["isam2_s"] = time.perf_counter() - t0
@@ -294,7 +340,7 @@ def refine_frames(
         lm_iterations = result.iterations
         outliers += result.outliers_removed
         readmitted += result.readmitted
-        dropped += result.landmarks_dropped
+        dropped += result.landmarks_demoted
         pose_cov, line_cov = result.pose_covariances, result.line_covariances
         stage["batch_s"] = result.seconds - result.marginals_seconds
         if config.covariances:
@@ -312,7 +358,11 @@ def refine_frames(
         final_cost = math.nan
     else:
         final_cost = float(active_graph(builder).error(estimate))
-    never = builder.uninitialised_tracks()
+    # Every track ends somewhere: the pending ones get a line-only estimate at the final poses
+    # where their views support one (with its uncertainty and quality flag), else a reason.
+    line_only = builder.line_only_estimates(estimate)
+    stage["line_only_s"] = time.perf_counter() - t0
+    never = {j: r for j, r in builder.uninitialised_tracks().items() if j not in line_only}
     reasons: dict[str, int] = {}
     for reason in never.values():
         reasons[reason] = reasons.get(reason, 0) + 1
@@ -326,7 +376,7 @@ def refine_frames(
         inlier_observations=sum(t.active_count() for t in tracks),
         outliers_removed=outliers,
         readmitted=readmitted,
-        landmarks_dropped=dropped,
+        landmarks_demoted=dropped,
         rejected_at_initialisation=sum(
             1 for t in tracks for s in t.states if s is ObservationState.REJECTED
         ),
@@ -346,10 +396,19 @@ def refine_frames(
         stage_seconds=stage,
         warnings=warnings_list,
     )
-    line_map = _line_map(builder, estimate, pose_cov, line_cov, {}, odometry_only)
+    line_map = _line_map(builder, estimate, pose_cov, line_cov, {}, odometry_only, line_only)
+    stats = dataclasses.replace(
+        stats,
+        lines_in_map=len(line_map.lines),
+        line_only_lines=sum(1 for line in line_map.lines if not line.in_graph),
+        weak_lines=sum(1 for line in line_map.lines if line.quality == "weak"),
+        duplicate_segments=builder.duplicate_segments,
+        segments_outside_image=builder.segments_outside_image,
+    )
     stage["map_s"] = time.perf_counter() - t0
     stage["total_s"] = time.perf_counter() - t_start
-    line_map = LineMap(line_map.poses, line_map.lines, stats.to_json())
+    line_map = LineMap(line_map.poses, line_map.lines,
+                       {**stats.to_json(), **line_map.stats})
     return RefineResult(
         line_map=line_map,
         stats=stats,

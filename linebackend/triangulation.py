@@ -131,6 +131,10 @@ class TriangulationConfig:
     pixel_sigma: float = 1.0
     max_direction_sigma_deg: float = 2.0
     max_position_sigma_ratio: float = 0.1
+    #: A line whose direction σ or position σ ratio exceeds the gate by this factor (or whose
+    #: information is singular, cond > :data:`MAX_INFORMATION_CONDITION`) is *degenerate*: its
+    #: views do not determine it (motion along the line), as opposed to merely *uncertain*.
+    degenerate_factor: float = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -150,6 +154,8 @@ class TriangulationResult:
     errors_px: np.ndarray
     max_plane_angle_deg: float
     extent_world: np.ndarray
+    #: first-order uncertainty of the line from the information of all views given (inliers)
+    uncertainty: LineUncertainty | None = None
 
     @property
     def ok(self) -> bool:
@@ -389,11 +395,18 @@ def triangulate_line(
     world_t_camera: np.ndarray,
     segments_px: np.ndarray,
     config: TriangulationConfig = TriangulationConfig(),  # noqa: B008 - frozen dataclass
+    information_views: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    precheck: bool = True,
 ) -> TriangulationResult:
     """Triangulate one track from its views and apply the gates (module docstring).
 
     ``world_R_camera`` ``(n, 3, 3)``, ``world_t_camera`` ``(n, 3)`` and ``segments_px``
-    ``(n, 4)`` are row-aligned, one row per view (distinct frames).
+    ``(n, 4)`` are row-aligned, one row per view (distinct frames): the views of the solve.
+    ``information_views`` (rotations, centres, segments), when given, are *all* the track's
+    views: the uncertainty and degeneracy gates then use the information of every one of them
+    that fits the line (reprojection within ``max_reprojection_px``), so a subsampled solve
+    does not discard information. ``precheck`` tests the uncertainty already at the linear
+    solution (it hardly depends on the exact line), before the costlier refinement.
     """
     rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
     centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
@@ -403,7 +416,7 @@ def triangulate_line(
     inliers = np.ones(n, dtype=bool)
     errors = np.full(n, np.nan)
 
-    def result(status, d=nan3, m=nan3, angle=0.0, extent=None):
+    def result(status, d=nan3, m=nan3, angle=0.0, extent=None, uncertainty=None):
         return TriangulationResult(
             status=status,
             direction=d,
@@ -412,6 +425,7 @@ def triangulate_line(
             errors_px=errors.copy(),
             max_plane_angle_deg=angle,
             extent_world=np.full((2, 3), np.nan) if extent is None else extent,
+            uncertainty=uncertainty,
         )
 
     if n < config.min_views:
@@ -424,22 +438,29 @@ def triangulate_line(
     scale = max(float(np.max(np.linalg.norm(centres - centre, axis=1))), 1e-3)
     max_rejected = int(math.floor(config.max_rejected_fraction * n))
 
-    def uncertain(d, m) -> bool:
-        u = line_uncertainty(
-            K, rotations[inliers], centres[inliers], segments[inliers], d, m, config.pixel_sigma
-        )
-        return not (
-            u.direction_sigma_deg <= config.max_direction_sigma_deg
-            and u.position_sigma_m
-            <= config.max_position_sigma_ratio * max(u.distance_m, config.min_depth_m)
-        )
+    def information_status(d, m) -> tuple[TriangulationStatus, LineUncertainty]:
+        """The uncertainty gate on the information of *all* views that fit (d, m)."""
+        if information_views is None:
+            R_all, t_all, s_all = rotations[inliers], centres[inliers], segments[inliers]  # noqa: N806
+        else:
+            R_all, t_all, s_all = information_views  # noqa: N806
+            fits = np.max(np.abs(reprojection_errors_px(K, R_all, t_all, s_all, d, m)), axis=1)
+            fits = fits <= config.max_reprojection_px
+            if int(fits.sum()) >= config.min_views:
+                R_all, t_all, s_all = R_all[fits], t_all[fits], s_all[fits]  # noqa: N806
+            else:
+                R_all, t_all, s_all = rotations[inliers], centres[inliers], segments[inliers]  # noqa: N806
+        u = line_uncertainty(K, R_all, t_all, s_all, d, m, config.pixel_sigma)
+        return uncertainty_status(u, config), u
 
     d, m = _conditioned_line(planes, centre, scale)
     if not np.all(np.isfinite(d)):
         return result(TriangulationStatus.DEGENERATE, angle=angle)
     # The uncertainty hardly depends on the exact line: test it before the costlier refinement.
-    if uncertain(d, m):
-        return result(TriangulationStatus.UNCERTAIN, d, m, angle)
+    if precheck:
+        status, _ = information_status(d, m)
+        if status is not TriangulationStatus.OK:
+            return result(status, d, m, angle)
     while True:
         if config.refine_iterations > 0:
             d, m = refine_line(
@@ -469,8 +490,9 @@ def triangulate_line(
             return result(TriangulationStatus.DEGENERATE, angle=angle)
     # Again at the refined line: a wrong linear solution can look certain (measured: forward
     # motion towards a distant vertical line gave a linear solution 86° off that passed).
-    if uncertain(d, m):
-        return result(TriangulationStatus.UNCERTAIN, d, m, angle)
+    status, uncertainty = information_status(d, m)
+    if status is not TriangulationStatus.OK:
+        return result(status, d, m, angle, uncertainty=uncertainty)
     lambdas, depths = endpoint_points_on_line(
         K, rotations[inliers], centres[inliers], segments[inliers], d, m
     )
@@ -478,7 +500,29 @@ def triangulate_line(
         return result(TriangulationStatus.NEGATIVE_DEPTH, d, m, angle)
     p0 = _cross(d, m)
     extent = np.array([p0 + lambdas.min() * d, p0 + lambdas.max() * d])
-    return result(TriangulationStatus.OK, d, m, angle, extent)
+    return result(TriangulationStatus.OK, d, m, angle, extent, uncertainty)
+
+
+#: Condition number of a line's 4×4 information above which it is singular (degenerate).
+MAX_INFORMATION_CONDITION = 1e12
+
+
+def uncertainty_status(u: LineUncertainty, config: TriangulationConfig) -> TriangulationStatus:
+    """OK, UNCERTAIN (above the gates) or DEGENERATE (far above them, or singular information)."""
+    if not (math.isfinite(u.direction_sigma_deg) and math.isfinite(u.position_sigma_m)):
+        return TriangulationStatus.DEGENERATE
+    if u.information_condition > MAX_INFORMATION_CONDITION:
+        return TriangulationStatus.DEGENERATE
+    direction_ratio = u.direction_sigma_deg / config.max_direction_sigma_deg
+    position_ratio = u.position_sigma_m / (
+        config.max_position_sigma_ratio * max(u.distance_m, config.min_depth_m)
+    )
+    worst = max(direction_ratio, position_ratio)
+    if worst <= 1.0:
+        return TriangulationStatus.OK
+    if worst > config.degenerate_factor:
+        return TriangulationStatus.DEGENERATE
+    return TriangulationStatus.UNCERTAIN
 
 
 @dataclass(frozen=True)
@@ -496,6 +540,8 @@ class LineUncertainty:
     direction_sigma_deg: float
     position_sigma_m: float
     distance_m: float
+    #: condition number of the 4×4 information (centroid frame)
+    information_condition: float = math.inf
 
 
 def line_uncertainty(
@@ -529,6 +575,8 @@ def line_uncertainty(
         covariance = np.full((4, 4), np.inf)
     if not np.all(np.isfinite(covariance)) or np.any(np.diag(covariance) < 0):
         return LineUncertainty(np.full((4, 4), np.inf), math.inf, math.inf, math.nan)
+    eigenvalues = np.linalg.eigvalsh(information)
+    condition = float(eigenvalues[-1] / eigenvalues[0]) if eigenvalues[0] > 0 else math.inf
     w1, w2 = float(w[0]), float(w[1])
     dir_cov = covariance[np.ix_([0, 2], [0, 2])]
     pos_jac = np.array([[0.0, -w1 / w2, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0 / w2**2]])
@@ -538,4 +586,5 @@ def line_uncertainty(
         direction_sigma_deg=math.degrees(math.sqrt(max(np.linalg.eigvalsh(dir_cov)[-1], 0.0))),
         position_sigma_m=math.sqrt(max(np.linalg.eigvalsh(pos_cov)[-1], 0.0)),
         distance_m=abs(w1 / w2),
+        information_condition=condition,
     )

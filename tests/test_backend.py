@@ -111,13 +111,14 @@ def test_isam2_and_batch_agree():
     assert abs(ra.ate_rmse_m - rb.ate_rmse_m) < 0.3 * max(ra.ate_rmse_m, rb.ate_rmse_m)
 
 
-def test_forward_corridor_reports_parallel_lines_as_never_initialised():
+def test_forward_corridor_never_maps_parallel_lines_as_good():
     log = simulate("corridor", "forward", frames=30, seed=0,
                    config=ObservationConfig(outlier_rate=0.0))
     result = refine_log(log.header, log.frames)  # must not raise
     never = set(result.stats.never_initialised_track_ids)
     assert result.stats.tracks_never_initialised == len(never) > 0
-    # true lines parallel to the motion (within 5°) that were observed are never initialised
+    # true lines parallel to the motion (within 5°) that were observed are never landmarks:
+    # they are not in the map, or a line-only estimate flagged weak
     motion = (log.groundtruth.poses[29].translation() - log.groundtruth.poses[0].translation())
     motion /= np.linalg.norm(motion)
     parallel = []
@@ -126,9 +127,15 @@ def test_forward_corridor_reports_parallel_lines_as_never_initialised():
         if abs(d @ motion) > math.cos(math.radians(5)) and j in result.stats.observed_track_ids:
             parallel.append(j)
     assert parallel
-    estimated = {line.id for line in result.line_map.lines}
-    assert not (set(parallel) & estimated)
-    assert set(parallel) <= never
+    by_id = result.line_map.line_by_id()
+    for j in parallel:
+        if j in by_id:
+            assert by_id[j].quality == "weak" and not by_id[j].in_graph, j
+        else:
+            assert j in never
+    assert sum(j in never for j in parallel) >= len(parallel) // 2
+    reasons = result.stats.never_initialised_reasons
+    assert reasons.get("degenerate", 0) + reasons.get("uncertain", 0) > 0
 
 
 def test_log_without_odometry_uses_pose_priors():

@@ -209,3 +209,51 @@ def test_uncertainty_matches_monte_carlo():
     mean_square = np.mean(np.square(angles))
     sigma_max = np.radians(unc.direction_sigma_deg)
     assert 0.7 * sigma_max**2 < mean_square < 2.0 * 1.3 * sigma_max**2
+
+
+# -- the gates on all the information (issue: initialisation on all the information) ----------
+
+
+def test_uncertainty_gate_uses_the_information_of_all_views_not_the_solve_subsample():
+    # 60 noisy views of one line on a short arc: the 20 views of the solve alone are too
+    # uncertain for the gate, all 60 are not (σ ∝ 1/√n); the gate sits between the two.
+    rng = np.random.default_rng(11)
+    poses = orbit_poses(60, arc=0.12)
+    segment = np.array([[[-0.6, 0.3, -0.4], [0.7, -0.2, 0.5]]])
+    obs = observe(CAMERA, poses, segment, sigma=1.0, rng=rng)[:, 0]
+    R, t = _arrays(poses)
+    sub = np.arange(0, 60, 3)
+    sigma_sub = line_uncertainty(CAMERA.K, R[sub], t[sub], obs[sub], *_true_line(segment[0]),
+                                 1.0).direction_sigma_deg
+    sigma_all = line_uncertainty(CAMERA.K, R, t, obs, *_true_line(segment[0]),
+                                 1.0).direction_sigma_deg
+    assert sigma_all < 0.7 * sigma_sub  # independent check of the premise: √(20/60) ≈ 0.58
+    gate = TriangulationConfig(max_direction_sigma_deg=0.5 * (sigma_sub + sigma_all),
+                               max_position_sigma_ratio=10.0, min_plane_angle_deg=0.0)
+    alone = triangulate_line(CAMERA.K, R[sub], t[sub], obs[sub], gate)
+    assert alone.status is TriangulationStatus.UNCERTAIN
+    both = triangulate_line(CAMERA.K, R[sub], t[sub], obs[sub], gate, information_views=(R, t, obs))
+    assert both.status is TriangulationStatus.OK
+    assert both.uncertainty.direction_sigma_deg < gate.max_direction_sigma_deg
+
+
+def _true_line(segment):
+    p, q = segment
+    d = (q - p) / np.linalg.norm(q - p)
+    return d, np.cross(p, d)
+
+
+def test_line_parallel_to_the_motion_is_degenerate_despite_an_apparent_plane_angle():
+    # Named degenerate case: the camera drives straight along a line (with 1 px noise the
+    # planes differ by several degrees, so the old 1° plane-angle gate let it through); its
+    # information decides: degenerate.
+    rng = np.random.default_rng(5)
+    line = np.array([[0.0, 5.0, 1.5], [0.0, 40.0, 1.5]])  # parallel to the y axis
+    poses = [look_at_pose([1.0, y, 1.0], [1.0, y + 10.0, 1.0]) for y in np.linspace(0, 3, 12)]
+    obs = observe(CAMERA, poses, line[None], sigma=1.0, rng=rng)[:, 0]
+    R, t = _arrays(poses)
+    planes = backprojection_planes(CAMERA.K, R, t, obs)
+    cosines = np.abs(planes[:, :3] @ planes[:, :3].T)
+    assert np.degrees(np.arccos(min(1.0, cosines.min()))) > 1.0  # the plane angle is no help
+    res = triangulate_line(CAMERA.K, R, t, obs, TriangulationConfig())
+    assert res.status is TriangulationStatus.DEGENERATE

@@ -1,0 +1,103 @@
+"""The track life cycle (linebackend.tracks) and the graph builder's use of it."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from linebackend.datasets.synthetic import ObservationConfig, simulate
+from linebackend.factors.keys import line_u_key
+from linebackend.graph import GraphBuilder
+from linebackend.isam import IsamRunner
+from linebackend.tracks import ObservationState, TrackBook, TrackReason, TrackState
+
+
+def test_transitions_are_checked_and_recorded():
+    book = TrackBook()
+    track, obs = book.observe(7, frame=0, row=3, segment_px=np.zeros(4))
+    assert track.state is TrackState.PENDING and track.rows == [3] and obs == 0
+    with pytest.raises(ValueError):
+        book.demote(track, 0, TrackReason.LOST_SUPPORT)  # not a landmark
+    book.attempt_failed(track, 0, TrackReason.UNCERTAIN, (np.ones(3), np.zeros(3)))
+    assert track.candidate is not None
+    book.attempt_failed(track, 1, TrackReason.INCONSISTENT, (np.ones(3), np.zeros(3)))
+    assert track.candidate is None  # only a lack of information keeps a candidate
+    book.promote(track, 2)
+    with pytest.raises(ValueError):
+        book.promote(track, 2)
+    with pytest.raises(ValueError):
+        book.set_observation(track, 0, ObservationState.ACTIVE)  # needs its record
+    book.set_observation(track, 0, ObservationState.ACTIVE, record=12)
+    assert book.landmarks() == [7]
+    assert book.demote(track, 5, TrackReason.LOST_SUPPORT) == [12]
+    assert track.states == [ObservationState.PENDING] and track.records == [-1]
+    assert [(t.state, t.reason) for t in track.history] == [
+        (TrackState.PENDING, TrackReason.UNCERTAIN),
+        (TrackState.PENDING, TrackReason.INCONSISTENT),
+        (TrackState.LANDMARK, TrackReason.INITIALISED),
+        (TrackState.PENDING, TrackReason.LOST_SUPPORT),
+    ]
+    assert book.reasons(min_views=1) == {7: "lost_support"}
+
+
+def test_a_landmark_that_loses_support_goes_back_to_pending_and_is_mapped_again():
+    log = simulate("room", frames=40, seed=1, config=ObservationConfig())
+    builder = GraphBuilder(log.header)
+    runner = IsamRunner(builder)
+    victim = None
+    for frame in log.frames:
+        runner.step(frame)
+        if victim is None and frame.frame >= 12 and builder.landmarks():
+            # the landmark with the most observations still to come
+            victim = builder.landmarks()[0]
+            runner._demote(victim, TrackReason.LOST_SUPPORT)
+            runner._flush_removals()
+            assert not runner.estimate.exists(line_u_key(victim))  # iSAM2 removed U, W
+            assert builder.tracks[victim].state is TrackState.PENDING
+    runner.finish()
+    track = builder.tracks[victim]
+    states = [t.state for t in track.history]
+    assert states.count(TrackState.LANDMARK) == 2, track.history
+    assert track.state is TrackState.LANDMARK
+    assert runner.estimate.exists(line_u_key(victim))
+
+
+def test_duplicate_segments_of_one_id_keep_the_one_that_fits():
+    # Every frame from 5 on gets, for a few tracks, a second segment with the same id taken from
+    # another line (a front end's double association). The one that fits the line is kept.
+    log = simulate("room", frames=30, seed=2, config=ObservationConfig())
+    rng = np.random.default_rng(0)
+    frames, wrong = [], set()
+    for index, frame in enumerate(log.frames):
+        ids, segs = frame.track_ids, frame.segments_px
+        if index >= 5 and len(ids) > 4:
+            pick = rng.choice(len(ids), size=3, replace=False)
+            extra_ids = ids[pick]
+            extra = segs[np.roll(pick, 1)]  # another line's segment under this id
+            for k, j in enumerate(extra_ids):
+                wrong.add((frame.frame, len(ids) + k))
+            ids = np.concatenate([ids, extra_ids])
+            segs = np.concatenate([segs, extra])
+        frames.append(dataclasses.replace(frame, track_ids=ids, segments_px=segs))
+    builder = GraphBuilder(log.header)
+    runner = IsamRunner(builder)
+    for frame in frames:
+        runner.step(frame)
+    runner.finish()
+    assert builder.duplicate_segments > 0
+    kept_wrong = kept_right = 0
+    for j in builder.landmarks():
+        track = builder.tracks[j]
+        for k, state in enumerate(track.states):
+            if state is ObservationState.ACTIVE:
+                if (track.frames[k], track.rows[k]) in wrong:
+                    kept_wrong += 1
+                else:
+                    kept_right += 1
+    assert kept_right > 100
+    assert kept_wrong <= 0.01 * kept_right
+    # both segments of a duplicated frame were candidates: the wrong one is a duplicate
+    states = [builder.tracks[j].states[k] for j in builder.landmarks()
+              for k in range(len(builder.tracks[j]))
+              if (builder.tracks[j].frames[k], builder.tracks[j].rows[k]) in wrong]
+    assert states and sum(s is ObservationState.DUPLICATE for s in states) >= 0.9 * len(states)
