@@ -1,0 +1,423 @@
+"""Robust extents of map lines: which part of an infinite Plücker line was observed.
+
+Conventions
+-----------
+- Camera poses are T_world_camera, passed as rotations ``world_R_camera`` ``(n, 3, 3)`` and
+  camera centres ``world_t_camera`` ``(n, 3)``; camera x right, y down, z forward.
+- Pixels ``[x1, y1, x2, y2]`` with the origin at the centre of the top-left pixel, so a camera
+  point X projects to ``K X / Z``.
+- Lines are Plücker lines, unit direction ``d`` and moment ``m = p × d`` (``p`` any point of the
+  line); a point of the line is ``p0 + λ d`` with ``p0 = d × m`` its point closest to the
+  origin. Extents are ``(2, 3)`` world points ordered along ``d`` (smaller λ first).
+
+Where each endpoint lands on the line
+-------------------------------------
+The line projects to ``x(λ) ∝ A + λ B`` (homogeneous pixels), ``A = K Rᵀ (p0 − t)``,
+``B = K Rᵀ d``. A detected endpoint ``e`` is placed on the line where the projection of the line
+passes the foot of ``e`` on the projected line: with ``τ`` the image direction of the projected
+line and ``s = e·τ``, ``λ = (A_z s − A_xy·τ) / (B_xy·τ − B_z s)``, depth ``Z = A_z + λ B_z``.
+Unlike the closest point of the endpoint's ray (``triangulation.endpoint_points_on_line``,
+which the old extent used) the pixel noise across the line does not move λ; only the error
+along the line does, and to first order ``σ_λ = σ_px |Z / (B_xy·τ − B_z s)| ≈ ρ σ_px /
+(f sin α)`` (``ρ`` the range, ``α`` the angle between the endpoint's ray and the line). That σ
+grows without bound as the ray grazes the line, and so does the effect of an error in the line
+itself (a line 0.5° off meets a ray at ``α`` about ``ρ · 0.5° / sin α`` away from where it
+should): a grazing view must not decide where the line ends.
+
+The rule (:class:`ExtentConfig`)
+--------------------------------
+Each view gives an observed interval ``[λ_lo, λ_hi]`` (its endpoints ordered along the line's
+image direction of increasing λ). An endpoint *determines* its end of the line when its depth
+is positive and its ray makes at least ``min_ray_angle_deg`` with the line. Each end is then
+estimated from the views that determine it, the low end from their ``λ_lo`` and the high end
+from their ``λ_hi`` (so the union of what different views saw counts: a view that saw only
+part of the line does not pull an end inwards):
+
+1. shift each ``λ`` outwards by ``inward_bias_px`` pixels along the line (LSD-style detections
+   end short of the true endpoint: in the simulator's model truncation is uniform in
+   [−1, 4] px, mean 1.5 px);
+2. upper confidence bounds ``u_i = λ_i + κ σ_i`` (low end; mirrored for the high end) with
+   ``κ = consistency_sigmas``: view ``i`` says the line reaches at least ``u_i``. The bound
+   ``b`` is the ``support_views``-th most outward ``u_i`` (fewer views: the most inward), so
+   where two or more views determine an end no single one can extend the line on its own;
+3. the views whose interval ``λ_i ± κ σ_i`` contains ``b`` — those that saw the end there, not
+   the ones that stopped short (partial views, fragments, image borders) nor those that ran
+   outward beyond their own σ — give the end as their ``1/σ²``-weighted mean; its σ is
+   ``(Σ 1/σ_i²)^{-1/2}``.
+
+Fallback, when no view determines an end: the median of that end's ``λ`` over the
+``fallback_views`` least grazing views with positive depth (σ: the median of theirs),
+flagged ``determined = False``; with no such view either, the end is NaN. When the two ends
+come out crossed (a line seen too short to resolve), both become their σ-weighted mean.
+
+:func:`line_extents` does many lines in one numpy pass (the views of all lines stacked, a
+line index per view); :func:`line_extent` is the same for one line. Measured in
+``tests/test_extent.py`` on a busy shared machine: 1596 lines with 6 views each, 23 µs per
+line batched, ~1.8 ms per line one call at a time (numpy call overhead): for a whole map, use
+:func:`line_extents`.
+
+Measured at the true poses and lines (``tests/test_extent.py``, 40 frames, σ = 1 px), median
+endpoint error against the old min/max rule: room 6.2 vs 7.3 mm, corridor (forward) 10.7 vs
+14.8 mm, street 25.7 vs 28.1 mm; no extent above 1.23× its true length. On maps refined by the
+pipeline (100 frames, estimated poses and lines) the old rule's worst extent was 27.5× the true
+length, this rule's 2.2× (a line 14° off).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Number of pixel coordinates of a segment, [x1, y1, x2, y2].
+SEGMENT_DIM = 4
+
+
+@dataclass(frozen=True)
+class ExtentConfig:
+    """Parameters of :func:`line_extent` (the rule: module docstring).
+
+    Attributes
+    ----------
+    min_ray_angle_deg
+        An endpoint whose ray makes a smaller angle (deg) with the line does not determine that
+        end. Default 5°, measured (``test_ray_angle_gate_measurement_behind_the_default``:
+        drives along 24 edges 0.05-0.4 m beside the path, σ = 1 px, the lines 0.5° off as a
+        triangulated line is): the p95 error of one view's endpoint is 0.76 m below 3°,
+        0.41 m at 3-5°, 0.20 m at 5-8°, 0.07 m above. With the lines 2° off, the extents'
+        length / true length is 0.72-1.37 without a gate, 0.73-1.24 with 5°, and 0.34-1.12
+        with 8°: from about 8° whole ends lose every determining view but fragments' inner
+        ends, and lines shrink. In the room / corridor (forward) / street scenes (100 frames,
+        true lines) no endpoint ray is below 5° and 0.01 % are below 8°, so the gate acts on
+        grazing drives and on lines well off, where a ray can graze the estimate (the street
+        line 14° off that the old rule stretched to 27.5× its length is 2.2× with it).
+    pixel_sigma
+        σ (px) of an endpoint's position along the segment; gives each view's σ_λ (the weights
+        and the consistency test) and the reported ``endpoint_sigma_m``.
+    support_views
+        The bound of an end is the ``support_views``-th most outward confidence bound: a
+        single view cannot extend the line alone (fewer determining views: the most inward).
+    consistency_sigmas
+        κ of the confidence bounds and of the consistency test.
+    inward_bias_px
+        Mean shortening (px) of a detected endpoint along the segment, added back outwards.
+        1.5 px is the mean of the simulator's LSD-style model (truncation uniform in
+        [−1, 4] px); measured median signed endpoint error (outward positive) on the
+        simulator's scenes at the true lines: −2 to −7 mm with 1.5 px, −18 to −55 mm with 0;
+        with OpenCV's LSD on rendered frames (room, 30 frames) +2.4 mm with 1.5 px, −2.8 mm
+        with 1.0, −14.7 mm with 0 — calibrate it for another detector.
+    fallback_views
+        How many of the least grazing views give an end nobody determines (their median).
+    min_depth_m
+        An endpoint placed at a smaller depth in its camera is invalid.
+    """
+
+    min_ray_angle_deg: float = 5.0
+    pixel_sigma: float = 1.0
+    support_views: int = 2
+    consistency_sigmas: float = 3.0
+    inward_bias_px: float = 1.5
+    fallback_views: int = 5
+    min_depth_m: float = 1e-3
+
+    def __post_init__(self) -> None:
+        for name in ("min_ray_angle_deg", "consistency_sigmas", "inward_bias_px", "min_depth_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be finite and non-negative, got {value}")
+        if not (math.isfinite(self.pixel_sigma) and self.pixel_sigma > 0.0):
+            raise ValueError(f"pixel_sigma must be finite and positive, got {self.pixel_sigma}")
+        for name in ("support_views", "fallback_views"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True, eq=False)
+class LineExtent:
+    """The observed part of a line.
+
+    Attributes
+    ----------
+    endpoints_world
+        ``(2, 3)`` world endpoints ordered along ``d`` (NaN where nothing placed an end).
+    endpoint_sigma_m
+        ``(2,)`` first-order σ (m) of each endpoint along the line, from ``pixel_sigma``.
+    views_used
+        ``(2,)`` number of views each endpoint was computed from.
+    determined
+        ``(2,)`` whether each endpoint came from views that determine it (False: fallback).
+    lambdas
+        ``(2,)`` the endpoints as ``λ`` of ``p0 + λ d``, ``p0 = d × m``.
+    """
+
+    endpoints_world: np.ndarray
+    endpoint_sigma_m: np.ndarray
+    views_used: np.ndarray
+    determined: np.ndarray
+    lambdas: np.ndarray
+
+    @property
+    def length_m(self) -> float:
+        """Length of the extent (NaN when an end is missing)."""
+        return float(self.lambdas[1] - self.lambdas[0])
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` along the last axis of broadcast 3-vectors (without its axis handling)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def _unit_lines(d: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d = np.asarray(d, dtype=float).reshape(-1, 3)
+    m = np.asarray(m, dtype=float).reshape(-1, 3)
+    norms = np.sqrt(np.einsum("ni,ni->n", d, d))
+    if not (np.all(norms > 0.0) and np.all(np.isfinite(d)) and np.all(np.isfinite(m))):
+        raise ValueError("line directions must be finite and non-zero, moments finite")
+    return d / norms[:, None], m / norms[:, None]
+
+
+def endpoint_lambdas(
+    K: np.ndarray,  # noqa: N803 - the standard name of the intrinsic matrix
+    world_R_camera: np.ndarray,
+    world_t_camera: np.ndarray,
+    segments_px: np.ndarray,
+    d: np.ndarray,
+    m: np.ndarray,
+    pixel_sigma: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Place every view's endpoints on its line (module docstring), ordered along it.
+
+    ``d``, ``m`` are one line ``(3,)`` or one per view ``(n, 3)`` (``d`` unit). Returns
+    ``(lambdas, sigmas, sin_ray_angle, depths)``, each ``(n, 2)``: column 0 is the endpoint
+    first along the image direction of increasing λ, column 1 the other; ``λ`` of
+    ``p0 + λ d`` (``p0 = d × m``), its first-order σ for ``pixel_sigma`` along the segment,
+    the sine of the angle between its ray and the line, and its depth in the camera. Entries
+    with a non-positive depth or a degenerate projection are NaN.
+    """
+    rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
+    centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
+    segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
+    d = np.broadcast_to(np.asarray(d, dtype=float), centres.shape)
+    p0 = _cross(d, np.broadcast_to(np.asarray(m, dtype=float), centres.shape))
+    offset = p0 - centres
+    # Camera-frame offset and direction (rows Rᵀ v), then the homogeneous image A + λ B.
+    a_cam = np.einsum("nji,nj->ni", rotations, offset)
+    b_cam = np.einsum("nji,nj->ni", rotations, d)
+    a = a_cam @ K.T
+    b = b_cam @ K.T
+    # The projected line l = A × B has the image direction τ = (l_y, −l_x).
+    tau_x = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    tau_y = a[:, 2] * b[:, 1] - a[:, 1] * b[:, 2]
+    tau_norm = np.hypot(tau_x, tau_y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tau_x = tau_x / tau_norm
+        tau_y = tau_y / tau_norm
+        a_t = a[:, 0] * tau_x + a[:, 1] * tau_y
+        b_t = b[:, 0] * tau_x + b[:, 1] * tau_y
+        s = segments[:, 0::2] * tau_x[:, None] + segments[:, 1::2] * tau_y[:, None]
+        # Orient by the sign of ds/dλ at the segment's midpoint (constant where depth > 0).
+        orientation = np.sign(b_t - b[:, 2] * (0.5 * (s[:, 0] + s[:, 1])))
+        swap = orientation * s[:, 0] > orientation * s[:, 1]
+        s[swap] = s[swap, ::-1]
+        denominator = b_t[:, None] - b[:, 2, None] * s  # ds/dλ times the depth
+        lambdas = (a[:, 2, None] * s - a_t[:, None]) / denominator
+        depths = a_cam[:, 2, None] + lambdas * b_cam[:, 2, None]
+        sigmas = pixel_sigma * np.abs(depths / denominator)
+        # sin of the ray angle: |r × d| / |r| with r = offset + λ d, d unit, so
+        # |r × d| = |offset × d| and |r|² = |offset|² + 2 λ offset·d + λ².
+        cross_norm = np.sqrt(np.einsum("ni,ni->n", *(2 * [_cross(offset, d)])))
+        od = np.einsum("ni,ni->n", offset, d)
+        oo = np.einsum("ni,ni->n", offset, offset)
+        ray_norm = np.sqrt(np.maximum(oo[:, None] + lambdas * (2.0 * od[:, None] + lambdas), 0.0))
+        sin_angle = cross_norm[:, None] / ray_norm
+    bad = ~(np.isfinite(lambdas) & np.isfinite(sigmas) & np.isfinite(sin_angle) & (depths > 0.0))
+    for array in (lambdas, sigmas, sin_angle, depths):
+        array[bad] = np.nan
+    return lambdas, sigmas, sin_angle, depths
+
+
+def _group_starts(groups: np.ndarray, lines: int) -> tuple[np.ndarray, np.ndarray]:
+    """Start row and count of each group in rows sorted by group."""
+    counts = np.bincount(groups, minlength=lines)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    return starts, counts
+
+
+def _robust_ends(
+    groups: np.ndarray, x: np.ndarray, sigma: np.ndarray, lines: int, config: ExtentConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per group, the low end (smallest x) from its determining rows: rule steps 2-3."""
+    kappa = config.consistency_sigmas
+    upper = x + kappa * sigma
+    order = np.lexsort((upper, groups))
+    starts, counts = _group_starts(groups, lines)
+    k = np.minimum(int(config.support_views), counts)
+    present = counts > 0
+    bound = np.full(lines, np.nan)
+    bound[present] = upper[order[starts[present] + k[present] - 1]]
+    row_bound = bound[groups]
+    used = (x - kappa * sigma <= row_bound) & (upper >= row_bound)
+    weights = np.where(used, 1.0 / np.square(sigma), 0.0)
+    total = np.bincount(groups, weights, minlength=lines)
+    weighted = np.bincount(groups, weights * x, minlength=lines)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        value = weighted / total
+        value_sigma = 1.0 / np.sqrt(total)
+    return value, value_sigma, np.bincount(groups, used, minlength=lines)
+
+
+def _fallback_ends(
+    groups: np.ndarray,
+    x: np.ndarray,
+    sigma: np.ndarray,
+    sin_angle: np.ndarray,
+    lines: int,
+    config: ExtentConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per group, the medians of ``x`` and σ over its least grazing rows."""
+    order = np.lexsort((-sin_angle, groups))
+    starts, counts = _group_starts(groups, lines)
+    rank = np.arange(len(groups)) - starts[groups[order]]
+    best = order[rank < config.fallback_views]
+    chosen = groups[best]
+    taken = np.minimum(counts, config.fallback_views)
+    value = np.full(lines, np.nan)
+    value_sigma = np.full(lines, np.nan)
+    for out, column in ((value, x[best]), (value_sigma, sigma[best])):
+        sorted_rows = np.lexsort((column, chosen))
+        first, _ = _group_starts(chosen, lines)
+        present = taken > 0
+        lo = first[present] + (taken[present] - 1) // 2
+        hi = first[present] + taken[present] // 2
+        out[present] = 0.5 * (column[sorted_rows[lo]] + column[sorted_rows[hi]])
+    return value, value_sigma, taken
+
+
+def line_extents(
+    K: np.ndarray,  # noqa: N803 - the standard name of the intrinsic matrix
+    world_R_camera: np.ndarray,
+    world_t_camera: np.ndarray,
+    segments_px: np.ndarray,
+    line_index: np.ndarray,
+    directions: np.ndarray,
+    moments: np.ndarray,
+    config: ExtentConfig = ExtentConfig(),  # noqa: B008 - frozen dataclass
+) -> list[LineExtent]:
+    """Extents of many lines in one vectorised pass (same results as :func:`line_extent`).
+
+    The views of every line are stacked: row ``i`` of ``world_R_camera`` ``(n, 3, 3)``,
+    ``world_t_camera`` ``(n, 3)`` and ``segments_px`` ``(n, 4)`` is a view of line
+    ``line_index[i]``, an index into ``directions`` / ``moments`` ``(L, 3)`` (Plücker d,
+    m = p × d). Returns one :class:`LineExtent` per line, in order (a line without views gets
+    NaN endpoints and ``views_used = 0``).
+    """
+    directions, moments = _unit_lines(directions, moments)
+    lines = len(directions)
+    groups = np.asarray(line_index, dtype=np.int64).reshape(-1)
+    if groups.size and (groups.min() < 0 or groups.max() >= lines):
+        raise ValueError(f"line_index must lie in [0, {lines}), got {groups.min()}..{groups.max()}")
+    rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
+    centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
+    segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
+    if not len(rotations) == len(centres) == len(segments) == len(groups):
+        raise ValueError(
+            f"row-aligned inputs differ in length: {len(rotations)} rotations, "
+            f"{len(centres)} centres, {len(segments)} segments, {len(groups)} line indices"
+        )
+    lambdas, sigmas, sin_angle, depths = endpoint_lambdas(
+        K, rotations, centres, segments, directions[groups], moments[groups], config.pixel_sigma
+    )
+    valid = depths >= config.min_depth_m  # False where NaN
+    sin_min = math.sin(math.radians(config.min_ray_angle_deg))
+    determining = valid & (sin_angle >= sin_min)
+    ends = np.full((lines, 2), np.nan)
+    ends_sigma = np.full((lines, 2), np.nan)
+    used = np.zeros((lines, 2), dtype=np.int64)
+    determined = np.zeros((lines, 2), dtype=bool)
+    bias = config.inward_bias_px / config.pixel_sigma
+    for k, sign in ((0, 1.0), (1, -1.0)):  # the high end mirrored: x = −λ
+        x = sign * lambdas[:, k]
+        rows = determining[:, k]
+        value, value_sigma, count = _robust_ends(
+            groups[rows], x[rows] - bias * sigmas[rows, k], sigmas[rows, k], lines, config
+        )
+        has = count > 0
+        determined[:, k] = has
+        rows = valid[:, k] & ~has[groups]
+        if rows.any():
+            f_value, f_sigma, f_count = _fallback_ends(
+                groups[rows], x[rows], sigmas[rows, k], sin_angle[rows, k], lines, config
+            )
+            value = np.where(has, value, f_value)
+            value_sigma = np.where(has, value_sigma, f_sigma)
+            count = np.where(has, count, f_count)
+        ends[:, k] = sign * value
+        ends_sigma[:, k] = value_sigma
+        used[:, k] = count
+    crossed = ends[:, 0] > ends[:, 1]  # seen too short to resolve: both at the weighted mean
+    if crossed.any():
+        w = 1.0 / np.square(ends_sigma[crossed])
+        ends[crossed] = (np.sum(w * ends[crossed], axis=1) / np.sum(w, axis=1))[:, None]
+    points = _cross(directions, moments)[:, None, :] + ends[..., None] * directions[:, None, :]
+    return [
+        LineExtent(
+            endpoints_world=points[i],
+            endpoint_sigma_m=ends_sigma[i],
+            views_used=used[i],
+            determined=determined[i],
+            lambdas=ends[i],
+        )
+        for i in range(lines)
+    ]
+
+
+def line_extent(
+    K: np.ndarray,  # noqa: N803 - the standard name of the intrinsic matrix
+    world_R_camera: np.ndarray,
+    world_t_camera: np.ndarray,
+    segments_px: np.ndarray,
+    d: np.ndarray,
+    m: np.ndarray,
+    config: ExtentConfig = ExtentConfig(),  # noqa: B008 - frozen dataclass
+) -> LineExtent:
+    """Robust extent of the line (d, m) from its views (rule: module docstring).
+
+    Parameters
+    ----------
+    K
+        ``(3, 3)`` intrinsic matrix (pixels: origin at the centre of the top-left pixel).
+    world_R_camera, world_t_camera
+        ``(n, 3, 3)`` rotations and ``(n, 3)`` centres of the cameras, T_world_camera (camera x
+        right, y down, z forward).
+    segments_px
+        ``(n, 4)`` segments ``[x1, y1, x2, y2]``, row-aligned with the poses; several rows may
+        come from one frame (fragments: each piece is its own row, its inner ends simply do
+        not reach the line's ends).
+    d, m
+        The line in Plücker coordinates, direction ``d`` and moment ``m = p × d`` (``d`` is
+        normalised here, ``m`` with it).
+    config
+        :class:`ExtentConfig`.
+
+    Returns
+    -------
+    LineExtent
+        Endpoints ordered along ``d``, their σ along the line, the views used and whether each
+        end was determined (or came from the fallback). Endpoints are NaN when no view placed
+        them (no views, or every endpoint behind its camera).
+    """
+    rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
+    (extent,) = line_extents(
+        K,
+        rotations,
+        world_t_camera,
+        segments_px,
+        np.zeros(len(rotations), dtype=np.int64),
+        np.asarray(d, dtype=float).reshape(1, 3),
+        np.asarray(m, dtype=float).reshape(1, 3),
+        config,
+    )
+    return extent

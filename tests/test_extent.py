@@ -1,0 +1,400 @@
+"""Tests of linebackend.extent: robust map-line extents against the simulator's ground truth.
+
+Everything is at the true poses; the lines are the true ones, or rotated about their midpoints
+as a triangulated line is off. Endpoint errors are ``|λ_estimated − λ_true|`` of each end along
+the line (the true endpoints' positions along the line used).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from linebackend.datasets.scenes import Scene
+from linebackend.datasets.synthetic import ObservationConfig, simulate
+from linebackend.datasets.trajectories import look_direction_pose
+from linebackend.extent import (
+    ExtentConfig,
+    endpoint_lambdas,
+    line_extent,
+    line_extents,
+)
+from linebackend.triangulation import endpoint_points_on_line
+from linebackend.types import EUROC_LIKE_CAMERA
+
+K = EUROC_LIKE_CAMERA.K
+FRAMES = 40
+SCENES = ("room", "corridor", "street")  # corridor: the forward trajectory
+
+
+def plucker(segment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    p, q = segment
+    d = (q - p) / np.linalg.norm(q - p)
+    return d, np.cross(p, d)
+
+
+def rotated(segment: np.ndarray, degrees: float, axis) -> np.ndarray:
+    """The segment rotated by ``degrees`` about ``axis`` through its midpoint."""
+    axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    a = math.radians(degrees)
+    rotation = np.eye(3) + math.sin(a) * k + (1 - math.cos(a)) * k @ k
+    middle = segment.mean(axis=0)
+    return (segment - middle) @ rotation.T + middle
+
+
+def true_lambdas(segment: np.ndarray, d: np.ndarray, m: np.ndarray) -> np.ndarray:
+    return np.sort((segment - np.cross(d, m)) @ d)
+
+
+def views_of_lines(log) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per true line: the rotations, centres (true poses) and segments of its detections."""
+    rows: dict[int, list] = {}
+    for i, observed in enumerate(log.observations):
+        pose = log.groundtruth.poses[i]
+        rotation, centre = pose.rotation().matrix(), np.asarray(pose.translation())
+        for row, source in enumerate(observed.source_line_ids):
+            if source >= 0:
+                rows.setdefault(int(source), []).append(
+                    (rotation, centre, log.frames[i].segments_px[row])
+                )
+    return {
+        j: (np.array([r[0] for r in v]), np.array([r[1] for r in v]), np.array([r[2] for r in v]))
+        for j, v in rows.items()
+    }
+
+
+def old_extent_lambdas(rotations, centres, segments, d, m) -> np.ndarray:
+    """The rule extent.py replaces: min/max of the endpoint rays' closest points."""
+    lambdas, _ = endpoint_points_on_line(K, rotations, centres, segments, d, m)
+    lambdas = lambdas[np.isfinite(lambdas)]
+    return np.array([lambdas.min(), lambdas.max()])
+
+
+def bound_m(true_length: float) -> float:
+    return 1.5 * true_length + 0.3
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    """Per scene: (ground-truth lines, views of each line) at σ = 1 px."""
+    out = {}
+    for name in SCENES:
+        log = simulate(name, frames=FRAMES, seed=0, config=ObservationConfig(pixel_sigma=1.0))
+        out[name] = (log.groundtruth.lines, views_of_lines(log))
+    return out
+
+
+def stacked(items):
+    """Stack per-line (rotations, centres, segments, d, m) for line_extents."""
+    rotations = np.concatenate([it[0] for it in items])
+    centres = np.concatenate([it[1] for it in items])
+    segments = np.concatenate([it[2] for it in items])
+    index = np.concatenate([np.full(len(it[0]), k) for k, it in enumerate(items)])
+    directions = np.array([it[3] for it in items])
+    moments = np.array([it[4] for it in items])
+    return rotations, centres, segments, index, directions, moments
+
+
+def scene_errors(lines, views, degrees=0.0, seed=0):
+    """Extents of every line (rotated by ``degrees``): new and old endpoint errors, lengths."""
+    rng = np.random.default_rng(seed)
+    items, truths, true_lengths = [], [], []
+    for j, (rotations, centres, segments) in sorted(views.items()):
+        segment = lines[j]
+        line = rotated(segment, degrees, rng.normal(size=3)) if degrees else segment
+        d, m = plucker(line)
+        items.append((rotations, centres, segments, d, m))
+        truths.append(true_lambdas(segment, d, m))
+        true_lengths.append(float(np.linalg.norm(segment[1] - segment[0])))
+    extents = line_extents(K, *stacked(items))
+    new = np.array([e.lambdas for e in extents])
+    old = np.array([old_extent_lambdas(*it) for it in items])
+    truths = np.array(truths)
+    determined = np.array([e.determined for e in extents])
+    return new - truths, old - truths, new, old, np.array(true_lengths), determined
+
+
+@pytest.mark.parametrize(
+    ("scene", "max_median_mm"), [("room", 10.0), ("corridor", 15.0), ("street", 30.0)]
+)
+def test_extents_at_the_true_lines_are_bounded_and_better_than_min_max(
+    scenes, scene, max_median_mm
+):
+    new_error, old_error, new, _, true_length, determined = scene_errors(*scenes[scene])
+    length = new[:, 1] - new[:, 0]
+    assert np.all(np.isfinite(new))
+    assert np.all(length <= 1.5 * true_length + 0.3), (length / true_length).max()
+    assert determined.mean() > 0.99
+    new_median = float(np.median(np.abs(new_error)))
+    old_median = float(np.median(np.abs(old_error)))
+    print(
+        f"{scene}: {len(new)} lines, endpoint error median {1000 * new_median:.1f} mm "
+        f"(min/max rule {1000 * old_median:.1f} mm), worst length ratio "
+        f"{(length / true_length).max():.2f}"
+    )
+    assert new_median < max_median_mm / 1000
+    assert new_median < old_median
+
+
+@pytest.mark.parametrize("scene", SCENES)
+def test_a_line_half_a_degree_off_keeps_its_extent_bounded(scenes, scene):
+    new_error, _, new, _, true_length, _ = scene_errors(*scenes[scene], degrees=0.5, seed=1)
+    length = new[:, 1] - new[:, 0]
+    assert np.all(np.isfinite(new))
+    assert np.all(length <= 1.5 * true_length + 0.3), (length / true_length).max()
+    median = float(np.median(np.abs(new_error)))
+    print(f"{scene}, lines 0.5° off: endpoint error median {1000 * median:.1f} mm")
+    assert np.median(np.abs(new_error)) < 0.03
+
+
+# ----------------------------------------------------------------------- driving along a line
+
+GRAZING_LENGTH_M = 1.4
+
+
+def drive_along_a_line(seed: int, beside=0.1, below=0.1, length=GRAZING_LENGTH_M):
+    """A camera at 1.5 m driving 10 m along +x past an edge (default 1.4 m, 0.1 m beside, 0.1 m
+    below its path) that starts 5 m ahead.
+
+    Returns the true segment and its views (true poses). The far end is seen at ray angles of
+    a few degrees; the camera passes the near end (behind it the near plane cuts the line).
+    """
+    height = 1.5
+    segment = np.array([[5.0, beside, height - below], [5.0 + length, beside, height - below]])
+    scene = Scene(
+        "grazing",
+        np.array([0]),
+        segment[None],
+        np.array([-10.0, -2.0, 1.0]),
+        np.array([20.0, 2.0, 2.0]),
+        "forward",
+    )
+    poses = [
+        look_direction_pose(np.array([x, 0.0, height]), 0.0, math.radians(4.0))
+        for x in np.linspace(-4.0, 6.0, 60)
+    ]
+    config = ObservationConfig(pixel_sigma=1.0, false_positives_per_frame=0.0)
+    log = simulate(scene, trajectory=poses, seed=seed, config=config)
+    return segment, views_of_lines(log)[0]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_grazing_drive_along_a_line_min_max_runs_off_and_the_new_rule_does_not(seed):
+    segment, (rotations, centres, segments) = drive_along_a_line(seed)
+    limit = bound_m(GRAZING_LENGTH_M)
+    # At the true line both rules are fine; the new one is close to the true length.
+    d, m = plucker(segment)
+    assert abs(line_extent(K, rotations, centres, segments, d, m).length_m - 1.4) < 0.1
+    # The line as triangulated from such a drive (all planes nearly alike): 3° off.
+    d, m = plucker(rotated(segment, 3.0, [0.0, 1.0, 1.0]))
+    _, sin_angle, _ = endpoint_lambdas(K, rotations, centres, segments, d, m)[1:]
+    assert math.degrees(math.asin(np.nanmin(sin_angle))) < 1.0  # grazing views
+    old = old_extent_lambdas(rotations, centres, segments, d, m)
+    new = line_extent(K, rotations, centres, segments, d, m)
+    ungated = line_extent(K, rotations, centres, segments, d, m, ExtentConfig(min_ray_angle_deg=0))
+    print(
+        f"seed {seed}: min/max {old[1] - old[0]:.2f} m, new {new.length_m:.2f} m, "
+        f"new without the ray-angle gate {ungated.length_m:.2f} m (true 1.40 m)"
+    )
+    assert old[1] - old[0] > limit  # measured 4.1-13.3 m over seeds 0-5
+    assert new.length_m <= limit  # measured 1.79-1.95 m
+    assert np.all(new.determined)
+    assert new.length_m < ungated.length_m  # the gate is what keeps the far end (2.6-3.2 m)
+
+
+def sees_end(rotations, centres, segments, end_world, margin_px=3.0, near_px=8.0):
+    """Views whose image holds the true endpoint and a detected endpoint within ``near_px``."""
+    camera = np.einsum("nji,nj->ni", rotations, end_world - centres)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pixels = (camera @ K.T)[:, :2] / camera[:, 2:]
+    inside = (camera[:, 2] > 0.1) & np.all(pixels >= margin_px, axis=1)
+    inside &= (pixels[:, 0] <= EUROC_LIKE_CAMERA.width - 1 - margin_px)
+    inside &= (pixels[:, 1] <= EUROC_LIKE_CAMERA.height - 1 - margin_px)
+    ends = segments.reshape(-1, 2, 2)
+    nearest = np.min(np.linalg.norm(ends - pixels[:, None, :], axis=2), axis=1)
+    return inside & (nearest < near_px)
+
+
+def test_ray_angle_gate_measurement_behind_the_default():
+    """The measurement behind ``ExtentConfig.min_ray_angle_deg`` (its docstring quotes it).
+
+    Drives along edges 0.05-0.4 m beside and 0.1 m above or 0.3 m below the path, 0.7-3 m
+    long, the line rotated 0.5° (random axes): the error of a single view's endpoint (shifted
+    by ``inward_bias_px``) against its ray angle, and the extents with gates 0-10°, lines 2° off.
+    """
+    rng = np.random.default_rng(11)
+    bias = ExtentConfig().inward_bias_px
+    angles, errors = [], []
+    ratios = {gate: [] for gate in (0.0, 3.0, 5.0, 8.0)}
+    for beside in (0.05, 0.1, 0.2, 0.4):
+        for below in (-0.1, 0.3):
+            for length in (0.7, 1.4, 3.0):
+                segment, (rotations, centres, segments) = drive_along_a_line(
+                    int(rng.integers(1000)), beside, below, length
+                )
+                for _ in range(3):
+                    d, m = plucker(rotated(segment, 0.5, rng.normal(size=3)))
+                    truth = true_lambdas(segment, d, m)
+                    lambdas, sigmas, sin_angle, _ = endpoint_lambdas(
+                        K, rotations, centres, segments, d, m
+                    )
+                    shifted = lambdas + bias * sigmas * np.array([-1.0, 1.0])
+                    for k in range(2):
+                        end = segment[np.argmin(np.abs((segment - np.cross(d, m)) @ d - truth[k]))]
+                        seen = sees_end(rotations, centres, segments, end)
+                        seen &= np.isfinite(shifted[:, k])
+                        angles += list(np.degrees(np.arcsin(sin_angle[seen, k])))
+                        errors += list(np.abs(shifted[seen, k] - truth[k]))
+                    d, m = plucker(rotated(segment, 2.0, rng.normal(size=3)))
+                    truth = true_lambdas(segment, d, m)
+                    for gate, out in ratios.items():
+                        extent = line_extent(
+                            K, rotations, centres, segments, d, m,
+                            ExtentConfig(min_ray_angle_deg=gate),
+                        )
+                        out.append(extent.length_m / (truth[1] - truth[0]))
+    angles, errors = np.array(angles), np.array(errors)
+    p95 = {}
+    for low, high in ((0, 3), (3, 5), (5, 8), (8, 90)):
+        chosen = (angles >= low) & (angles < high)
+        p95[low] = float(np.percentile(errors[chosen], 95))
+        print(
+            f"ray angle [{low}, {high})°: {chosen.sum()} views, single-view endpoint error "
+            f"median {np.median(errors[chosen]):.3f} m, p95 {p95[low]:.3f} m"
+        )
+    for gate, values in ratios.items():
+        print(f"gate {gate}°, lines 2° off: length / true {min(values):.2f}-{max(values):.2f}")
+    assert p95[0] > 1.5 * p95[5] and p95[5] > p95[8]
+    assert max(ratios[5.0]) < max(ratios[0.0])  # the gate trims the grazing tail
+    assert min(ratios[5.0]) > 0.5 > min(ratios[8.0])  # a larger gate starts losing whole ends
+
+
+# -------------------------------------------------------------------------- exact geometry
+
+
+def exact_views(segment, centres, look_at):
+    """Noise-free segments of ``segment`` seen from cameras at ``centres`` looking at a point."""
+    rotations, rows = [], []
+    for c in centres:
+        forward = (look_at - c) / np.linalg.norm(look_at - c)
+        right = np.cross(forward, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        rotation = np.column_stack([right, np.cross(forward, right), forward])
+        camera = (segment - c) @ rotation
+        pixels = camera @ K.T
+        rows.append((pixels[:, :2] / pixels[:, 2:]).reshape(4))
+        rotations.append(rotation)
+    return np.array(rotations), np.asarray(centres, dtype=float), np.array(rows)
+
+
+def test_exact_segments_give_the_exact_endpoints_in_the_pixel_convention():
+    rng = np.random.default_rng(3)
+    exact = ExtentConfig(inward_bias_px=0.0)
+    for _ in range(20):
+        segment = rng.uniform(-1.0, 1.0, size=(2, 3)) + [0.0, 0.0, 5.0]
+        centres = rng.uniform(-1.0, 1.0, size=(6, 3))
+        rotations, centres, segments = exact_views(segment, centres, segment.mean(axis=0))
+        d, m = plucker(segment)
+        extent = line_extent(K, rotations, centres, segments, d, m, exact)
+        np.testing.assert_allclose(extent.endpoints_world, segment, atol=1e-8)
+        assert np.all(extent.determined)
+        # Ordered along d: the opposite orientation swaps them.
+        flipped = line_extent(K, rotations, centres, segments, -d, -m, exact)
+        np.testing.assert_allclose(flipped.endpoints_world, segment[::-1], atol=1e-8)
+
+
+def test_no_determining_view_falls_back_to_the_least_grazing_views():
+    # A 6 m line seen from 6-12 m ahead, 0.3 m beside: every ray within 3° of the line.
+    segment = np.array([[6.0, 0.3, 0.0], [12.0, 0.3, 0.0]])
+    centres = np.column_stack([np.linspace(-0.4, 0.4, 9), np.zeros(9), np.zeros(9)])
+    rotations, centres, segments = exact_views(segment, centres, np.array([9.0, 0.0, 0.0]))
+    d, m = plucker(segment)
+    sin_angle = endpoint_lambdas(K, rotations, centres, segments, d, m)[2]
+    assert np.degrees(np.arcsin(sin_angle.max())) < 5.0
+    extent = line_extent(K, rotations, centres, segments, d, m)
+    assert not extent.determined.any()
+    assert list(extent.views_used) == [5, 5]
+    np.testing.assert_allclose(extent.endpoints_world, segment, atol=1e-6)
+    # With a smaller gate the same views determine the ends.
+    gated = line_extent(K, rotations, centres, segments, d, m, ExtentConfig(min_ray_angle_deg=1))
+    assert gated.determined.all()
+
+
+def test_sigma_is_the_first_order_effect_of_a_pixel_along_the_segment():
+    segment = np.array([[-0.5, 0.2, 4.0], [0.8, -0.3, 6.0]])
+    centres = np.array([[0.0, 0.0, 0.0], [0.6, 0.1, 0.2], [-0.7, 0.0, 0.4]])
+    rotations, centres, segments = exact_views(segment, centres, segment.mean(axis=0))
+    d, m = plucker(segment)
+    lambdas, sigmas, _, _ = endpoint_lambdas(K, rotations, centres, segments, d, m, 2.0)
+    h = 1e-4
+    for view in range(3):
+        a, b = segments[view, :2], segments[view, 2:]
+        along = (b - a) / np.linalg.norm(b - a)
+        for columns in (slice(0, 2), slice(2, 4)):
+            moved = segments.copy()
+            moved[view, columns] += h * along
+            change = endpoint_lambdas(K, rotations, centres, moved, d, m)[0][view] - lambdas[view]
+            column = int(np.argmax(np.abs(change)))  # the other endpoint does not move at all
+            assert change[1 - column] == 0.0
+            assert abs(change[column]) / h == pytest.approx(sigmas[view, column] / 2.0, rel=1e-3)
+    # One view: the end's σ is that view's σ.
+    single = line_extent(K, rotations[:1], centres[:1], segments[:1], d, m)
+    np.testing.assert_allclose(single.endpoint_sigma_m, sigmas[0] / 2.0, rtol=1e-12)
+
+
+def test_edge_cases_and_input_checks():
+    d, m = np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 0.0])
+    empty = line_extent(K, np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros((0, 4)), d, m)
+    assert np.all(np.isnan(empty.endpoints_world)) and list(empty.views_used) == [0, 0]
+    assert math.isnan(empty.length_m)
+    with pytest.raises(ValueError, match="direction"):
+        line_extent(K, np.eye(3)[None], np.zeros((1, 3)), np.zeros((1, 4)), np.zeros(3), m)
+    with pytest.raises(ValueError, match="line_index"):
+        line_extents(K, np.eye(3)[None], np.zeros((1, 3)), np.ones((1, 4)), [1], d[None], m[None])
+    with pytest.raises(ValueError, match="differ in length"):
+        line_extents(K, np.eye(3)[None], np.zeros((2, 3)), np.ones((1, 4)), [0], d[None], m[None])
+    for bad in (dict(pixel_sigma=0.0), dict(support_views=0), dict(min_ray_angle_deg=-1.0)):
+        with pytest.raises(ValueError):
+            ExtentConfig(**bad)
+    # A line behind the camera places nothing.
+    behind = line_extent(
+        K, np.eye(3)[None], np.zeros((1, 3)), np.array([[300.0, 200.0, 400.0, 260.0]]),
+        np.array([1.0, 0.0, 0.0]), np.cross([0.0, 0.0, -5.0], [1.0, 0.0, 0.0]),
+    )
+    assert np.all(np.isnan(behind.lambdas))
+
+
+# ------------------------------------------------------------------------------ vectorised
+
+
+def test_many_lines_at_once_match_one_by_one_and_time_per_line(scenes):
+    items = []
+    for lines, views in scenes.values():
+        for j, (rotations, centres, segments) in sorted(views.items()):
+            line = rotated(lines[j], 1.0, [1.0, 2.0, 3.0])
+            items.append((rotations, centres, segments, *plucker(line)))
+    args = stacked(items)
+    best = math.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        extents = line_extents(K, *args)
+        best = min(best, time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    one_by_one = [line_extent(K, *it) for it in items]
+    single = time.perf_counter() - t0
+    for batched, alone in zip(extents, one_by_one, strict=True):
+        np.testing.assert_array_equal(batched.endpoints_world, alone.endpoints_world)
+        np.testing.assert_array_equal(batched.endpoint_sigma_m, alone.endpoint_sigma_m)
+        np.testing.assert_array_equal(batched.views_used, alone.views_used)
+    views = len(args[0]) / len(items)
+    print(
+        f"{len(items)} lines, {views:.1f} views per line: line_extents "
+        f"{1e6 * best / len(items):.0f} µs per line, line_extent one by one "
+        f"{1e6 * single / len(items):.0f} µs per line"
+    )
+    assert len(items) > 500
+    assert best / len(items) < 1e-3  # generous: measured ~45 µs on a busy machine
