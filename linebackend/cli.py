@@ -26,6 +26,7 @@ SUBCOMMAND_MODULES: tuple[str, ...] = (
     "linebackend.commands.evaluate",
     "linebackend.commands.replay",
     "linebackend.commands.regress",
+    "linebackend.commands.sweep",
 )
 
 

@@ -112,7 +112,7 @@ def test_scheduler_parsing_and_executor_choice():
     assert isinstance(make_executor("local", None, jobs=3), LocalExecutor)
 
 
-@pytest.mark.parametrize("command", [["regress"]])
+@pytest.mark.parametrize("command", [["regress"], ["sweep", "--out", "x.jsonl", "--seeds", "1"]])
 def test_without_dask_the_dask_executor_is_a_one_line_error(monkeypatch, capsys, command):
     monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
     code = main([*command, "--executor", "dask", "--scheduler", "local:1"])
