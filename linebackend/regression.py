@@ -2,16 +2,22 @@
 
 A :class:`RegressionCase` fixes everything that decides a result — scene, trajectory, frames,
 observation model, seed and backend mode — so its metrics are reproducible. :func:`run_suite`
-runs the cases of a suite in worker processes (one process per case, at most ``jobs`` at a
-time, so a case that crashes, even in C++, is a failure of that case alone, reported with its
-traceback or exit signal) and compares every metric with the stored baseline.
+runs every seed of every case of a suite as a task of its own on an executor
+(:mod:`linebackend.executors`: local worker processes, at most ``jobs`` at a time, or a Dask
+cluster; each task in a process of its own, so a case that crashes, even in C++, is a failure
+of that case alone, reported with its traceback or exit signal), takes the medians over the
+seeds and compares every metric with the stored baseline.
 
 Baselines (``linebackend/baselines/<suite>.json``) are produced by the code and changed only by
 ``update_baselines=True`` (``linebackend regress --update-baselines``); the change is a diff of
-that file. Each metric has a one-sided tolerance (:data:`METRIC_TOLERANCES`; wider for a few named
-cases, :data:`CASE_TOLERANCES`, each with its measured reason): a regression is a
-result *worse* than ``baseline`` by more than ``relative·|baseline| + absolute``; a better
-result passes (and is shown, so one can decide to move the baseline).
+that file. Each metric has a one-sided tolerance: a regression is a result *worse* than
+``baseline`` by more than the slack; a better result passes (and is shown, so one can decide to
+move the baseline). The slack (:data:`TOLERANCE_RULE`, stored per case and metric in baseline
+files of version 2) is the widest of the metric's default (:data:`METRIC_TOLERANCES`,
+``relative·|baseline| + absolute``), ``k·(p90 − p10)`` of the case's per-seed values, and a
+hand-set exception (:data:`CASE_TOLERANCES`, each with its measured reason in
+:data:`CASE_TOLERANCE_REASONS`). Version 1 files (values only) still read, with the defaults
+and exceptions.
 """
 
 from __future__ import annotations
