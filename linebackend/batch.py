@@ -26,7 +26,7 @@ import numpy as np
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key, values_subset
 from linebackend.graph import CHI2_2DOF, POSE_DOF, GraphBuilder
 from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt
-from linebackend.tracks import ObservationState, TrackReason
+from linebackend.tracks import TrackReason
 
 #: Dimension of the line tangent [θ (3), φ (1)].
 LINE_DOF = 4
@@ -112,12 +112,10 @@ def _gate(
     if pairs:
         chi2 = builder.whitened_chi2(pairs, estimate)
         for (line_id, obs), value in zip(pairs, chi2, strict=True):
-            track = builder.tracks[line_id]
-            if value < config.readmit_chi2 and track.states[obs] is not ObservationState.DUPLICATE:
+            if value < config.readmit_chi2:
                 builder.queue_readmission(line_id, obs)
                 readmitted += 1
         builder.apply_readmissions()
-        builder.take_replaced()
     return removed, readmitted, demoted
 
 

@@ -400,7 +400,6 @@ class GraphBuilder:
         self.segments_outside_image = 0
         self.duplicate_segments = 0
         self._readmit: list[tuple[int, int]] = []
-        self._replaced: list[int] = []
         # pose matrices by frame, valid for one estimate object (iSAM2 makes a new one per step)
         self._pose_cache_owner: object = object()
         self._pose_cache: dict[int, np.ndarray] = {}
@@ -591,20 +590,27 @@ class GraphBuilder:
         return GraphIncrement(records=records, values=values, new_landmarks=new_landmarks)
 
     def _admit_new(self, track: Track, observations: list[int], estimate, current) -> list[int]:
-        """Factors for a landmark's new observations; of several in one frame the best fit."""
+        """Factors for a landmark's new observations in one frame.
+
+        Several segments of one id in a frame are all candidates: those that fit the line
+        (worst endpoint distance within ``max_reprojection_px``; fragments of one detection all
+        do) get a factor, the others are duplicates (readmitted when they fit later); when none
+        fits, the best one gets a factor and the gate decides.
+        """
         if len(observations) == 1:
             return [self._line_record(track, observations[0])]
         line = self._line_of(track.line_id, estimate)
-        if line is None:
-            best = observations[0]
-        else:
+        keep = observations[:1]
+        if line is not None:
             R, t, segments = self.views(track, observations, estimate, current)  # noqa: N806
             errors = np.abs(reprojection_errors_px(self.K, R, t, segments, *line)).max(axis=1)
-            best = observations[int(np.argmin(errors))]
+            fit = [k for k, e in zip(observations, errors, strict=True)
+                   if e <= self._triangulation.max_reprojection_px]
+            keep = fit or [observations[int(np.argmin(errors))]]
         for obs in observations:
-            if obs != best:
+            if obs not in keep:
                 self.tracks.set_observation(track, obs, ObservationState.DUPLICATE)
-        return [self._line_record(track, best)]
+        return [self._line_record(track, obs) for obs in keep]
 
     def _line_of(self, line_id: int, estimate: gtsam.Values | None):
         if estimate is not None and estimate.exists(line_u_key(line_id)):
@@ -723,20 +729,14 @@ class GraphBuilder:
     ) -> tuple[list[int], list[int]]:
         """Split a track's observations at the line (d, m): (inliers, the rest).
 
-        Inliers: worst endpoint distance within the gate's ``max_reprojection_px``, one per frame
-        (the best fit); the other segments of such a frame are duplicates.
+        Inliers: worst endpoint distance within the gate's ``max_reprojection_px`` (several in
+        one frame when they all fit: fragments of one detection).
         """
         n = len(track)
         R, t, segments = self.views(track, range(n), estimate, current)  # noqa: N806
         errors = np.abs(reprojection_errors_px(self.K, R, t, segments, d, m)).max(axis=1)
-        best: dict[int, int] = {}
-        for k in range(n):
-            f = track.frames[k]
-            if f not in best or errors[k] < errors[best[f]]:
-                best[f] = k
-        inliers = [k for k in best.values() if errors[k] <= self._triangulation.max_reprojection_px]
-        inlier_set = set(inliers)
-        return sorted(inliers), [k for k in range(n) if k not in inlier_set]
+        fits = errors <= self._triangulation.max_reprojection_px
+        return [k for k in range(n) if fits[k]], [k for k in range(n) if not fits[k]]
 
     def _try_initialise(
         self,
@@ -876,37 +876,18 @@ class GraphBuilder:
                                     ObservationState.REMOVED)
 
     def queue_readmission(self, line_id: int, obs: int) -> None:
-        """Add observation ``obs`` of ``line_id`` back as a factor in the next increment.
-
-        A duplicate replaces the active observation of its frame (when it fits better).
-        """
+        """Add observation ``obs`` of ``line_id`` back as a factor in the next increment."""
         self._readmit.append((line_id, obs))
 
     def apply_readmissions(self) -> list[int]:
-        """Turn the queued readmissions into active factor records; returns the new records.
-
-        The replaced observation of a readmitted duplicate is deactivated: the caller removes
-        its factor (:meth:`take_replaced`).
-        """
+        """Turn the queued readmissions into active factor records; returns the new records."""
         records = []
         for line_id, obs in self._readmit:
             track = self.tracks[line_id]
             if track.state is TrackState.LANDMARK and track.states[obs] in EXCLUDED_STATES:
-                if track.states[obs] is ObservationState.DUPLICATE:
-                    f = track.frames[obs]
-                    for other, state in enumerate(track.states):
-                        if track.frames[other] == f and state is ObservationState.ACTIVE:
-                            self._replaced.append(track.records[other])
-                            self.deactivate(track.records[other])
-                            self.tracks.set_observation(track, other, ObservationState.DUPLICATE)
                 records.append(self._line_record(track, obs))
         self._readmit.clear()
         return records
-
-    def take_replaced(self) -> list[int]:
-        """Records deactivated by readmitted duplicates since the last call (to remove)."""
-        replaced, self._replaced = self._replaced, []
-        return replaced
 
     def deactivate(self, record_index: int) -> None:
         """Mark a factor record inactive (removed from the graph)."""

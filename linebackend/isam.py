@@ -183,7 +183,6 @@ class IsamRunner:
         start = time.perf_counter()
         increment = self.builder.add_frame(frame, self.estimate)
         graph = increment.graph(self.builder)
-        self._remove_replaced()
         removals = self._pending_removals
         self._pending_removals = []
         linearisations = self.builder.batch.linearisations
@@ -250,12 +249,6 @@ class IsamRunner:
             if not added and self.outliers_removed == removed and self.readmitted == readmitted:
                 break
 
-    def _remove_replaced(self) -> None:
-        for index in self.builder.take_replaced():
-            slot = self.builder.records[index].graph_index
-            if slot >= 0:
-                self._pending_removals.append(slot)
-
     def _initialise_remaining(self) -> bool:
         """Last triangulation attempts, at the converged poses; whether a landmark was added."""
         increment = self.builder.initialise_remaining(self.estimate)
@@ -267,7 +260,6 @@ class IsamRunner:
     def _readmit_queued(self) -> None:
         """Turn the queued readmissions into active factor records (picked up by a rebuild)."""
         self.builder.apply_readmissions()
-        self.builder.take_replaced()  # the rebuild holds exactly the active factors
 
     def _converge(self) -> None:
         """Levenberg–Marquardt on the whole active graph from the estimate, then a fresh ISAM2.
@@ -432,8 +424,7 @@ class IsamRunner:
         A landmark left with fewer than ``min_views`` active observations goes back to pending
         (:meth:`GraphBuilder.demote_landmark`); its factors leave iSAM2 at once, so that it can
         be triangulated again. With ``readmit``, excluded observations of landmarks (removed,
-        rejected, duplicates) below ``readmit_chi2`` come back (a duplicate only when it fits
-        better than its frame's active observation).
+        rejected, duplicates) below ``readmit_chi2`` come back.
         """
         builder = self.builder
         if records is None:
@@ -474,29 +465,11 @@ class IsamRunner:
                  if self.estimate.exists(line_u_key(j))]
         if not pairs:
             return
-        # the active observation of each frame holding a duplicate, for the comparison
-        active_of: dict[tuple[int, int], int] = {}
-        for j, o in pairs:
-            track = builder.tracks[j]
-            if track.states[o] is ObservationState.DUPLICATE:
-                f = track.frames[o]
-                for k, state in enumerate(track.states):
-                    if state is ObservationState.ACTIVE and track.frames[k] == f:
-                        active_of[(j, f)] = k
-        rivals = [(j, k) for (j, _f), k in active_of.items()]
-        chi2 = builder.whitened_chi2(pairs + rivals, self.estimate)
-        rival_chi2 = {(j, f): chi2[len(pairs) + i]
-                      for i, ((j, f), _k) in enumerate(active_of.items())}
-        for (line_id, obs), value in zip(pairs, chi2[: len(pairs)], strict=True):
-            if value >= self.config.readmit_chi2:
-                continue
-            track = builder.tracks[line_id]
-            if track.states[obs] is ObservationState.DUPLICATE:
-                rival = rival_chi2.get((line_id, track.frames[obs]))
-                if rival is not None and not value < rival:
-                    continue
-            builder.queue_readmission(line_id, obs)
-            self.readmitted += 1
+        chi2 = builder.whitened_chi2(pairs, self.estimate)
+        for (line_id, obs), value in zip(pairs, chi2, strict=True):
+            if value < self.config.readmit_chi2:
+                builder.queue_readmission(line_id, obs)
+                self.readmitted += 1
 
     def _demote(self, line_id: int, reason: TrackReason) -> None:
         for index in self.builder.demote_landmark(line_id, self._current_frame(), reason):

@@ -45,8 +45,8 @@ from linebackend.graph import (
     orthonormal_from_line,
 )
 from linebackend.isam import IsamConfig, IsamRunner
+from linebackend.extent import ExtentConfig, line_extents
 from linebackend.map_io import LineMap, MapLine, MapPose, write_map, write_tum
-from linebackend.triangulation import endpoint_points_on_line
 from linebackend.types import Frame, SegmentLogHeader
 
 ProgressCallback = Callable[[int, int], None]
@@ -152,25 +152,45 @@ def _mode(value: Mode | str) -> Mode:
         raise InputError(f"unknown mode {value!r} (isam2, batch, odometry)") from None
 
 
-def _extent(builder: GraphBuilder, track, observations, estimate, d, m) -> np.ndarray:
-    """The extent of a line from the observations that determine it (see :mod:`extent`)."""
-    R, t, segments = builder.views(track, observations, estimate)  # noqa: N806
-    try:
-        from linebackend.extent import ExtentConfig, line_extent
-    except ImportError:  # pragma: no cover - until the extent module lands
-        lambdas, _ = endpoint_points_on_line(builder.K, R, t, segments, d, m)
-        lambdas = lambdas[np.isfinite(lambdas)]
-        p0 = np.cross(d, m)
-        if not len(lambdas):
-            return np.array([p0, p0])
-        return np.array([p0 + lambdas.min() * d, p0 + lambdas.max() * d])
-    return line_extent(builder.K, R, t, segments, d, m, ExtentConfig(
-        pixel_sigma=builder.gate_sigma)).endpoints_world
+def _extents(builder: GraphBuilder, entries, estimate: gtsam.Values) -> list[np.ndarray]:
+    """Extents of the map lines from the views that determine them (:mod:`linebackend.extent`).
+
+    ``entries`` are ``(track, LineEstimate)``; one vectorised pass over all their views. An end
+    no view places (every ray grazes the line) falls back to the other end, and a line with
+    neither to its point closest to its cameras' centroid (a zero-length extent).
+    """
+    if not entries:
+        return []
+    rotations, centres, segments, index = [], [], [], []
+    for i, (track, line) in enumerate(entries):
+        R, t, segs = builder.views(track, list(line.observations), estimate)  # noqa: N806
+        rotations.append(R)
+        centres.append(t)
+        segments.append(segs)
+        index.append(np.full(len(segs), i))
+    extents = line_extents(
+        builder.K, np.concatenate(rotations), np.concatenate(centres), np.concatenate(segments),
+        np.concatenate(index), np.array([line.d for _, line in entries]),
+        np.array([line.m for _, line in entries]), ExtentConfig(pixel_sigma=builder.gate_sigma),
+    )
+    out = []
+    for (_track, line), extent, t in zip(entries, extents, centres, strict=True):
+        ends = np.array(extent.endpoints_world, dtype=float)
+        finite = np.all(np.isfinite(ends), axis=1)
+        if finite.any() and not finite.all():
+            ends[~finite] = ends[finite][0]
+        elif not finite.any():
+            d = line.d / np.linalg.norm(line.d)
+            p0 = np.cross(d, line.m)
+            c = t.mean(axis=0)
+            ends[:] = p0 + ((c - p0) @ d) * d
+        out.append(ends)
+    return out
 
 
-def _map_line(builder, track, line: LineEstimate, estimate, covariance, in_graph) -> MapLine | None:
+def _map_line(builder, track, line: LineEstimate, extent, estimate, covariance,
+              in_graph) -> MapLine | None:
     d, m = line.d, line.m
-    extent = _extent(builder, track, list(line.observations), estimate, d, m)
     if covariance is None:
         covariance = builder.line_covariance_world(track, list(line.observations), estimate, d, m)
     if not (np.all(np.isfinite(d)) and np.all(np.isfinite(m)) and np.all(np.isfinite(extent))):
@@ -213,31 +233,28 @@ def _line_map(
         )
         for f in builder.frames
     )
-    lines = []
-    removed: list[list[int]] = []
+    entries = []  # (track, LineEstimate, in_graph)
     for j in sorted(builder.landmarks()):
-        track = builder.tracks[j]
         if use_initial_lines:
             values = gtsam.Values()
             U, W = orthonormal_from_line(*builder.initial_lines[j])
             values.insert(line_u_key(j), U)
             values.insert(line_w_key(j), W)
             line = builder.line_estimate(j, values, pose_values=estimate)
-        else:
-            if not estimate.exists(line_u_key(j)):
-                continue
+        elif estimate.exists(line_u_key(j)):
             line = builder.line_estimate(j, estimate)
-        if line is None:
-            continue
-        entry = _map_line(builder, track, line, estimate, line_covariances.get(j), True)
-        if entry is None:
-            continue
-        lines.append(entry)
-        used = set(line.observations)
-        removed.extend([track.frames[k], track.rows[k]] for k in range(len(track)) if k not in used)
+        else:
+            line = None
+        if line is not None:
+            entries.append((builder.tracks[j], line, True))
     for j, line in sorted((line_only or {}).items()):
-        track = builder.tracks[j]
-        entry = _map_line(builder, track, line, estimate, None, False)
+        entries.append((builder.tracks[j], line, False))
+    extents = _extents(builder, [(track, line) for track, line, _ in entries], estimate)
+    lines = []
+    removed: list[list[int]] = []
+    for (track, line, in_graph), extent in zip(entries, extents, strict=True):
+        covariance = line_covariances.get(track.line_id) if in_graph else None
+        entry = _map_line(builder, track, line, extent, estimate, covariance, in_graph)
         if entry is None:
             continue
         lines.append(entry)
