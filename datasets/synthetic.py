@@ -6,8 +6,12 @@ z forward; world z up); ``previous_T_current`` is T_previous_current; GTSAM's ta
 ``measured = true · Exp(ξ)``, ``ξ ~ N(0, diag(odometry_sigma²))``.
 
 The pose guess of frame 0 is the true pose; the guess of frame k is the dead-reckoned chain
-``guess_{k-1} · measured_k``, so the guesses drift as a real front end's do. The track id of a
-correctly associated segment is the id of its true line. All randomness comes from one seed:
+``guess_{k-1} · measured_k``, so the guesses drift as a real front end's do. How the pose
+information is given is :class:`PoseGuesses`: odometry and dead-reckoned guesses (the default),
+the dead-reckoned guesses alone, or independent guesses ``true_k · Exp(ξ_k)``,
+``ξ_k ~ N(0, diag(pose_sigma²))`` with no odometry (GPS-like). The ``obstacles`` of a scene
+(the racks of ``warehouse``) hide what is behind them (:func:`unoccluded_parts`). The track id
+of a correctly associated segment is the id of its true line. All randomness comes from one seed:
 :class:`numpy.random.SeedSequence` ``(seed)`` is split into independent streams for the scene,
 the odometry and the observations, so (scene, trajectory, frames, config, seed) reproduces the
 log byte for byte, and changing an observation knob leaves the scene and the odometry unchanged.
@@ -16,7 +20,8 @@ log byte for byte, and changing an observation knob leaves the scene and the odo
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from enum import Enum
 
 import gtsam
 import numpy as np
@@ -30,9 +35,16 @@ from linebackend.datasets.observation import (
     ObservationStats,
     RenderConfig,
     observe_lines,
+    project_segments,
     visible_projections,
 )
-from linebackend.datasets.scenes import SCENES, Scene, build_scene
+from linebackend.datasets.scenes import (
+    SCENES,
+    Scene,
+    build_scene,
+    scene_size_for_frames,
+    unoccluded_parts,
+)
 from linebackend.datasets.trajectories import TRAJECTORIES, build_trajectory
 from linebackend.types import EUROC_LIKE_CAMERA, Frame, GroundTruth, PinholeCamera, SegmentLogHeader
 
@@ -42,6 +54,7 @@ __all__ = [
     "ObservationConfig",
     "ObservationMode",
     "ObservationStats",
+    "PoseGuesses",
     "RenderConfig",
     "SCENES",
     "TRAJECTORIES",
@@ -57,6 +70,36 @@ DEFAULT_FRAMES = 100
 #: ``progress(done, total)`` callback.
 ProgressCallback = Callable[[int, int], None]
 
+#: Default σ of an independent pose guess (``PoseGuesses.INDEPENDENT``): rad ×3, then m ×3.
+DEFAULT_POSE_SIGMA: tuple[float, float, float, float, float, float] = (
+    0.01,
+    0.01,
+    0.01,
+    0.05,
+    0.05,
+    0.05,
+)
+
+
+class PoseGuesses(Enum):
+    """How a synthetic log gives pose information (the header's ``pose_guess`` when no odometry).
+
+    Every mode draws its noise from the same stream, so the scene and the segments do not depend
+    on the mode.
+    """
+
+    #: Every frame but the first carries the measured odometry (noise ``odometry_sigma`` per
+    #: step) and its dead-reckoned pose guess; the first frame's guess is the true pose.
+    ODOMETRY = "odometry"
+    #: The same dead-reckoned guesses without the odometry field: consecutive guesses differ by
+    #: the noisy relative motion (σ ``odometry_sigma`` per step, written as ``pose_step_sigma``),
+    #: so the absolute error is a random walk; header ``pose_guess: "dead_reckoning"``.
+    DEAD_RECKONING = "dead_reckoning"
+    #: No odometry; every frame's guess (the first one too) is ``true · Exp(ξ)``, ξ ~ N(0,
+    #: diag(pose_sigma²)) drawn independently per frame; header ``pose_guess: "independent"``
+    #: and ``pose_sigma``.
+    INDEPENDENT = "independent"
+
 
 @dataclass(frozen=True, eq=False)
 class SyntheticLog:
@@ -65,8 +108,9 @@ class SyntheticLog:
     Attributes
     ----------
     header, frames
-        What a segment log file holds (``frames[0]`` has the true pose and no odometry; later
-        frames carry the measured odometry and the dead-reckoned pose guess).
+        What a segment log file holds (with ``PoseGuesses.ODOMETRY``: ``frames[0]`` has the
+        true pose and no odometry, later frames carry the measured odometry and the
+        dead-reckoned pose guess; the other modes have no odometry, see :class:`PoseGuesses`).
     groundtruth
         True poses per frame, true 3D segments per line id, and the label (source line id, −1
         for a false positive) of every segment row per frame (``source_line_ids``).
@@ -107,6 +151,34 @@ def _noisy_odometry(
     return measured
 
 
+def _independent_guesses(
+    true_poses: Sequence[gtsam.Pose3], sigma: Sequence[float], rng: np.random.Generator
+) -> list[gtsam.Pose3]:
+    """Guesses ``true · Exp(ξ)`` with independent ``ξ ~ N(0, diag(sigma²))`` per frame."""
+    sigma_vec = np.asarray(sigma, dtype=float)
+    return [
+        pose.compose(gtsam.Pose3.Expmap(rng.normal(size=POSE_DOF) * sigma_vec))
+        for pose in true_poses
+    ]
+
+
+def _visible_scene(
+    scene: Scene, world_T_camera: gtsam.Pose3, camera: PinholeCamera, config: ObservationConfig
+) -> Scene:
+    """Return the scene as a camera sees it: the segments in view, trimmed to what is not hidden.
+
+    Only for scenes with ``obstacles``; the others are returned as they are.
+    """
+    if len(scene.obstacles) == 0:
+        return scene
+    indices, _ = project_segments(
+        scene.segments_world, world_T_camera, camera, config.near_m, config.max_depth_m
+    )
+    centre = np.asarray(world_T_camera.translation(), dtype=float)
+    trimmed, keep = unoccluded_parts(scene.segments_world[indices], centre, scene.obstacles)
+    return replace(scene, line_ids=scene.line_ids[indices[keep]], segments_world=trimmed[keep])
+
+
 def simulate(
     scene: str | Scene = "room",
     trajectory: str | Sequence[gtsam.Pose3] | None = None,
@@ -116,6 +188,8 @@ def simulate(
     scene_size: int | None = None,
     camera: PinholeCamera = EUROC_LIKE_CAMERA,
     progress: ProgressCallback | None = None,
+    pose_guesses: PoseGuesses | str = PoseGuesses.ODOMETRY,
+    pose_sigma: Sequence[float] | None = None,
 ) -> SyntheticLog:
     """Generate a synthetic segment log and its ground truth.
 
@@ -134,20 +208,45 @@ def simulate(
         The observation model (:class:`ObservationConfig`); ``ObservationConfig.noise_free()``
         gives exact data.
     scene_size
-        Approximate number of segments of the scene (``None``: the scene's default).
+        Approximate number of segments of the scene (``None``: the scene's default; for a
+        scene that grows with the trajectory, ``warehouse``, a size that fits the frame count:
+        the blocks whose tour is walked at about 5 cm per frame, ≈ one per 360 frames,
+        :func:`scene_size_for_frames`).
     camera
         Intrinsics and image size.
     progress
         Called as ``progress(done, total)`` after each frame.
+    pose_guesses
+        How pose information is given (:class:`PoseGuesses` or its value: ``"odometry"``,
+        ``"dead_reckoning"``, ``"independent"``).
+    pose_sigma
+        σ of an independent guess, rad ×3 then m ×3 (``None``: :data:`DEFAULT_POSE_SIGMA`);
+        only with ``PoseGuesses.INDEPENDENT``.
 
     Returns
     -------
     SyntheticLog
     """
+    try:
+        pose_guesses = PoseGuesses(pose_guesses)
+    except ValueError:
+        known = ", ".join(m.value for m in PoseGuesses)
+        raise ValueError(f"unknown pose_guesses {pose_guesses!r}; known: {known}") from None
+    if pose_sigma is not None:
+        if pose_guesses is not PoseGuesses.INDEPENDENT:
+            raise ValueError("pose_sigma is the noise of independent pose guesses only")
+        pose_sigma = tuple(float(v) for v in pose_sigma)
+        if len(pose_sigma) != POSE_DOF or not all(np.isfinite(pose_sigma)) or min(pose_sigma) < 0:
+            raise ValueError(f"pose_sigma must be {POSE_DOF} finite non-negative numbers")
+    elif pose_guesses is PoseGuesses.INDEPENDENT:
+        pose_sigma = DEFAULT_POSE_SIGMA
     scene_seq, odometry_seq, observation_seq = np.random.SeedSequence(seed).spawn(3)
     if isinstance(scene, Scene):
         scene_obj = scene
     else:
+        if scene_size is None:
+            named = trajectory is None or isinstance(trajectory, str)
+            scene_size = scene_size_for_frames(scene, frames if named else len(trajectory))
         scene_obj = build_scene(scene, scene_size, np.random.default_rng(scene_seq))
     if trajectory is None:
         trajectory = scene_obj.default_trajectory
@@ -161,12 +260,18 @@ def simulate(
             raise ValueError("a trajectory needs at least 2 poses")
     frame_count = len(true_poses)
 
-    odometry = _noisy_odometry(
-        true_poses, config.odometry_sigma, np.random.default_rng(odometry_seq)
-    )
-    guesses = [true_poses[0]]
-    for previous_T_current in odometry:
-        guesses.append(guesses[-1].compose(previous_T_current))
+    if pose_guesses is PoseGuesses.INDEPENDENT:
+        odometry = None
+        guesses = _independent_guesses(true_poses, pose_sigma, np.random.default_rng(odometry_seq))
+    else:
+        odometry = _noisy_odometry(
+            true_poses, config.odometry_sigma, np.random.default_rng(odometry_seq)
+        )
+        guesses = [true_poses[0]]
+        for previous_T_current in odometry:
+            guesses.append(guesses[-1].compose(previous_T_current))
+        if pose_guesses is PoseGuesses.DEAD_RECKONING:
+            odometry = None
 
     observation_rng = np.random.default_rng(observation_seq)
     renderer = None
@@ -180,8 +285,9 @@ def simulate(
     observations: list[FrameObservations] = []
     stats = ObservationStats()
     for index, world_T_camera in enumerate(true_poses):
+        seen = _visible_scene(scene_obj, world_T_camera, camera, config)
         visible_ids, visible_px = visible_projections(
-            line_ids, scene_obj.segments_world, world_T_camera, camera, config
+            seen.line_ids, seen.segments_world, world_T_camera, camera, config
         )
         if renderer is None:
             observed = observe_lines(
@@ -189,7 +295,7 @@ def simulate(
             )
         else:
             observed = renderer.observe(
-                scene_obj, world_T_camera, visible_ids, line_ids, observation_rng
+                seen, world_T_camera, visible_ids, line_ids, observation_rng
             )
         stats.add(observed.stats)
         observations.append(observed)
@@ -198,7 +304,7 @@ def simulate(
                 frame=index,
                 stamp=round(index * FRAME_PERIOD_S, 9),
                 world_T_camera=guesses[index],
-                previous_T_current=None if index == 0 else odometry[index - 1],
+                previous_T_current=None if index == 0 or odometry is None else odometry[index - 1],
                 track_ids=observed.track_ids,
                 segments_px=observed.segments_px,
             )
@@ -207,10 +313,16 @@ def simulate(
             progress(index + 1, frame_count)
 
     pixel_sigma = config.render.nominal_pixel_sigma if renderer is not None else config.pixel_sigma
+    odometry_sigma = tuple(float(s) for s in config.odometry_sigma)
     header = SegmentLogHeader(
         camera=camera,
         pixel_sigma=float(pixel_sigma),
-        odometry_sigma=tuple(float(s) for s in config.odometry_sigma),  # type: ignore[arg-type]
+        odometry_sigma=odometry_sigma if odometry is not None else None,  # type: ignore[arg-type]
+        pose_sigma=pose_sigma,  # type: ignore[arg-type]
+        pose_guess=None if pose_guesses is PoseGuesses.ODOMETRY else pose_guesses.value,
+        pose_step_sigma=(  # type: ignore[arg-type]
+            odometry_sigma if pose_guesses is PoseGuesses.DEAD_RECKONING else None
+        ),
         extra={
             "generator": {
                 "name": "linebackend.datasets.synthetic",
@@ -220,6 +332,7 @@ def simulate(
                 "frames": int(frame_count),
                 "seed": int(seed),
                 "observations": config.mode.value,
+                "pose_guesses": pose_guesses.value,
             }
         },
     )

@@ -13,6 +13,10 @@ the number of frames asked for (the step grows when fewer frames are asked).
 - ``lawnmower``: rows along the long axis joined by U-turns.
 - ``sweep``: rotation-dominant: one full turn on the spot, with a small circle of the camera
   centre (radius 0.15 m) and a slow pitch nod.
+- ``aisles``: the scene's closed ``route`` with rounded corners (``warehouse``: up and down
+  every aisle, then back along the front cross aisle, the opposite way, to the start: lines
+  leave the view and come back, one loop closure); round the free-space box in scenes without
+  a route.
 
 Registry: :data:`TRAJECTORIES` maps a name to a :class:`TrajectoryBuilder`.
 """
@@ -25,7 +29,7 @@ from collections.abc import Callable
 import gtsam
 import numpy as np
 
-from linebackend.datasets.scenes import Scene
+from linebackend.datasets.scenes import AISLE_CORNER_RADIUS_M, Scene
 
 _WORLD_UP = np.array([0.0, 0.0, 1.0])
 #: Default downward tilt of the camera (rad).
@@ -167,6 +171,71 @@ def sweep(scene: Scene, frames: int, radius_m: float = 0.15) -> list[gtsam.Pose3
     return poses
 
 
+def _rounded_tour(corners: np.ndarray, radius_m: float, points_per_m: float = 20.0) -> np.ndarray:
+    """Dense closed 2D polyline through ``corners`` (closed), each corner a circular arc.
+
+    A corner's radius is ``radius_m``, or less where a neighbouring side is shorter than two
+    radii. The polyline starts at ``corners[0]`` and ends there; ``corners[0]`` must lie on a
+    straight side (a point between two collinear sides, not a turn).
+    """
+    n = len(corners)
+    sides = [corners[(i + 1) % n] - corners[i] for i in range(n)]
+    lengths = [float(np.linalg.norm(v)) for v in sides]
+    units = [v / max(length, 1e-12) for v, length in zip(sides, lengths, strict=True)]
+    pieces = [corners[:1]]
+    for i in range(1, n + 1):
+        corner = corners[i % n]
+        incoming, outgoing = units[i - 1], units[i % n]
+        turn = math.atan2(
+            incoming[0] * outgoing[1] - incoming[1] * outgoing[0], float(incoming @ outgoing)
+        )
+        if abs(turn) < 1e-9:
+            continue
+        cut = math.tan(abs(turn) / 2)
+        radius = min(radius_m, 0.5 * lengths[i - 1] / cut, 0.5 * lengths[i % n] / cut)
+        start = corner - radius * cut * incoming
+        left = np.array([-incoming[1], incoming[0]]) * math.copysign(1.0, turn)
+        centre = start + radius * left
+        count = max(4, int(abs(turn) * radius * points_per_m))
+        phi = np.linspace(0.0, turn, count)
+        offset = start - centre
+        c, s = np.cos(phi), np.sin(phi)
+        arc = centre + np.column_stack(
+            [c * offset[0] - s * offset[1], s * offset[0] + c * offset[1]]
+        )
+        pieces.append(arc)
+    pieces.append(corners[:1])
+    dense = np.concatenate(pieces)
+    # straight sides: enough samples for a smooth heading
+    out = [dense[:1]]
+    for a, b in zip(dense[:-1], dense[1:], strict=True):
+        count = max(1, int(np.linalg.norm(b - a) * points_per_m))
+        out.append(a + np.linspace(0.0, 1.0, count + 1)[1:, None] * (b - a))
+    return np.concatenate(out)
+
+
+def aisles(
+    scene: Scene, frames: int, corner_radius_m: float = AISLE_CORNER_RADIUS_M
+) -> list[gtsam.Pose3]:
+    """Tour the scene's aisles (warehouse; elsewhere round the free space) back to the start.
+
+    The tour is the scene's closed ``route`` with corners rounded to ``corner_radius_m`` (the
+    free-space box's rectangle when the scene has no route), walked once in ``frames`` equal
+    steps; the last frame is one step before the first.
+    """
+    corners = scene.route
+    if corners is None:
+        low, high = scene.free_space_min[:2], scene.free_space_max[:2]
+        corners = np.array(
+            [[0.5 * (low[0] + high[0]), low[1]], [high[0], low[1]], [high[0], high[1]],
+             [low[0], high[1]], [low[0], low[1]]]
+        )
+    dense = _rounded_tour(np.asarray(corners, dtype=float), corner_radius_m)
+    # a closed tour: ``frames`` equal steps, the last one a step before the start
+    xy, yaw = _along_path(dense, frames + 1)
+    return _poses(scene, xy[:-1], yaw[:-1], frames)
+
+
 #: A trajectory builder: ``builder(scene, frames) -> list of world_T_camera``.
 TrajectoryBuilder = Callable[[Scene, int], list[gtsam.Pose3]]
 
@@ -176,6 +245,7 @@ TRAJECTORIES: dict[str, TrajectoryBuilder] = {
     "forward": forward,
     "lawnmower": lawnmower,
     "sweep": sweep,
+    "aisles": aisles,
 }
 
 

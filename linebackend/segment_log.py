@@ -10,11 +10,13 @@ JSON Lines, gzip-compressed when the file name ends in ``.gz``. Line 1 is the he
      "pixel_sigma": 1.0,
      "odometry_sigma": [0.002, 0.002, 0.002, 0.01, 0.01, 0.01]}
 
-``odometry_sigma`` and ``pose_sigma`` are optional; both are per-axis standard deviations in
-GTSAM's Pose3 tangent order, rad ×3 (rotation) then m ×3 (translation). ``odometry_sigma`` is the
-noise of one frame-to-frame odometry step; ``pose_sigma`` the noise of weak priors on the pose
-guesses of a log without odometry. Every further line is one frame, in strictly increasing
-``frame`` order::
+``odometry_sigma``, ``pose_sigma``, ``pose_guess`` and ``pose_step_sigma`` are optional; the
+sigmas are per-axis standard deviations in GTSAM's Pose3 tangent order, rad ×3 (rotation) then
+m ×3 (translation). ``odometry_sigma`` is the noise of one frame-to-frame odometry step;
+``pose_sigma`` the noise of an absolute pose guess; ``pose_guess`` (``"dead_reckoning"``, the
+default when absent, or ``"independent"``) how the ``pose`` of a frame without odometry relates
+to its neighbours; ``pose_step_sigma`` the noise of the relative motion between consecutive
+guesses. Every further line is one frame, in strictly increasing ``frame`` order::
 
     {"frame": 0, "stamp": 0.0, "pose": {"t": [x, y, z], "q": [qx, qy, qz, qw]},
      "odometry": {"t": [...], "q": [...]}, "segments": [[track_id, x1, y1, x2, y2], ...]}
@@ -79,6 +81,7 @@ import numpy as np
 from linebackend.atomic_io import atomic_output
 from linebackend.errors import InputError
 from linebackend.types import (
+    POSE_GUESS_KINDS,
     UNASSOCIATED_TRACK_ID,
     Frame,
     GroundTruth,
@@ -102,7 +105,16 @@ ZERO_LENGTH_PX = 1e-9
 #: Default distance (pixels) an endpoint may lie outside the image before the segment is skipped.
 DEFAULT_MAX_OUTSIDE_PX = 50.0
 
-_HEADER_KEYS = ("format", "version", "camera", "pixel_sigma", "odometry_sigma", "pose_sigma")
+_HEADER_KEYS = (
+    "format",
+    "version",
+    "camera",
+    "pixel_sigma",
+    "odometry_sigma",
+    "pose_sigma",
+    "pose_guess",
+    "pose_step_sigma",
+)
 
 
 class SegmentLogWarning(UserWarning):
@@ -261,6 +273,13 @@ def parse_header(obj: Any, where: _Where) -> SegmentLogHeader:
         raise where.error("pixel_sigma must not be negative")
     odometry_sigma = _sigma(obj.get("odometry_sigma"), "odometry_sigma", where)
     pose_sigma = _sigma(obj.get("pose_sigma"), "pose_sigma", where)
+    pose_guess = obj.get("pose_guess")
+    if pose_guess is not None and (
+        not isinstance(pose_guess, str) or pose_guess not in POSE_GUESS_KINDS
+    ):
+        known = ", ".join(f"'{kind}'" for kind in POSE_GUESS_KINDS)
+        raise where.error(f"pose_guess must be one of {known}, got {json.dumps(pose_guess)[:40]}")
+    pose_step_sigma = _sigma(obj.get("pose_step_sigma"), "pose_step_sigma", where)
     extra = {key: value for key, value in obj.items() if key not in _HEADER_KEYS}
     return SegmentLogHeader(
         camera=camera,
@@ -268,6 +287,8 @@ def parse_header(obj: Any, where: _Where) -> SegmentLogHeader:
         odometry_sigma=odometry_sigma,  # type: ignore[arg-type]
         pose_sigma=pose_sigma,  # type: ignore[arg-type]
         extra=extra,
+        pose_guess=pose_guess,
+        pose_step_sigma=pose_step_sigma,  # type: ignore[arg-type]
     )
 
 
@@ -295,6 +316,10 @@ def header_to_json(header: SegmentLogHeader) -> dict[str, Any]:
         obj["odometry_sigma"] = [float(s) for s in header.odometry_sigma]
     if header.pose_sigma is not None:
         obj["pose_sigma"] = [float(s) for s in header.pose_sigma]
+    if header.pose_guess is not None:
+        obj["pose_guess"] = str(header.pose_guess)
+    if header.pose_step_sigma is not None:
+        obj["pose_step_sigma"] = [float(s) for s in header.pose_step_sigma]
     for key, value in header.extra.items():
         if key not in _HEADER_KEYS:
             obj[key] = value

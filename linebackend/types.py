@@ -41,12 +41,25 @@ class PinholeCamera:
 EUROC_LIKE_CAMERA = PinholeCamera(width=752, height=480, fx=458.6, fy=457.3, cx=367.2, cy=248.4)
 
 
+#: How the pose guesses of frames without odometry relate to each other (header ``pose_guess``).
+POSE_GUESS_KINDS = ("dead_reckoning", "independent")
+#: ``pose_guess`` of a header that does not say (real front ends' guesses are dead reckoning).
+DEFAULT_POSE_GUESS = "dead_reckoning"
+
+
 @dataclass(frozen=True)
 class SegmentLogHeader:
     """Header (first line) of a segment log, version 1.
 
-    ``odometry_sigma`` and ``pose_sigma`` are per-axis standard deviations in GTSAM's Pose3
-    tangent order: rad ×3 (rotation), then m ×3 (translation). ``extra`` keeps unknown keys.
+    ``odometry_sigma``, ``pose_sigma`` and ``pose_step_sigma`` are per-axis standard deviations
+    in GTSAM's Pose3 tangent order: rad ×3 (rotation), then m ×3 (translation):
+    ``odometry_sigma`` of one odometry step, ``pose_sigma`` of an absolute pose guess,
+    ``pose_step_sigma`` of the relative motion between the guesses of consecutive frames.
+    ``pose_guess`` (one of :data:`POSE_GUESS_KINDS`, ``None`` when the header does not say; see
+    :attr:`pose_guess_kind`) says how the ``pose`` of a frame without odometry relates to its
+    neighbours: ``"dead_reckoning"`` (chained from the previous guess: errors of consecutive
+    guesses are correlated, the absolute error grows like a random walk) or ``"independent"``
+    (each guess carries its own error, σ ``pose_sigma``, GPS-like). ``extra`` keeps unknown keys.
     """
 
     camera: PinholeCamera
@@ -54,6 +67,19 @@ class SegmentLogHeader:
     odometry_sigma: tuple[float, float, float, float, float, float] | None = None
     pose_sigma: tuple[float, float, float, float, float, float] | None = None
     extra: dict = field(default_factory=dict)
+    pose_guess: str | None = None
+    pose_step_sigma: tuple[float, float, float, float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if self.pose_guess is not None and self.pose_guess not in POSE_GUESS_KINDS:
+            raise ValueError(
+                f"pose_guess must be one of {', '.join(POSE_GUESS_KINDS)}, got {self.pose_guess!r}"
+            )
+
+    @property
+    def pose_guess_kind(self) -> str:
+        """``pose_guess``, or :data:`DEFAULT_POSE_GUESS` when the header does not say."""
+        return self.pose_guess if self.pose_guess is not None else DEFAULT_POSE_GUESS
 
 
 @dataclass(frozen=True, eq=False)

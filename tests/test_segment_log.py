@@ -6,6 +6,7 @@ import gzip
 import json
 import math
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import gtsam
@@ -122,6 +123,48 @@ def test_round_trip_is_exact(tmp_path, name):
             )
 
 
+@pytest.mark.parametrize(
+    ("pose_guess", "pose_sigma", "pose_step_sigma"),
+    [
+        ("dead_reckoning", None, (0.002, 0.002, 0.003, 0.01, 0.01, 0.02)),
+        ("independent", (0.01, 0.01, 0.01, 0.05, 0.05, 0.5), None),
+        ("independent", (0.01,) * 6, (0.02,) * 6),
+    ],
+)
+def test_pose_guess_header_round_trip(tmp_path, pose_guess, pose_sigma, pose_step_sigma):
+    header = SegmentLogHeader(
+        camera=EUROC_LIKE_CAMERA,
+        pose_sigma=pose_sigma,
+        pose_guess=pose_guess,
+        pose_step_sigma=pose_step_sigma,
+        extra={"vendor": 1},
+    )
+    frames = [replace(f, previous_T_current=None) for f in sample_frames(np.random.default_rng(4))]
+    frames = [f for f in frames if f.world_T_camera is not None]
+    path = tmp_path / "log.jsonl"
+    write_segment_log(path, header, frames)
+    first = json.loads(path.read_text().splitlines()[0])
+    assert first["pose_guess"] == pose_guess
+    assert ("pose_step_sigma" in first) == (pose_step_sigma is not None)
+    assert "odometry_sigma" not in first
+    header2, frames2, _ = read_segment_log(path)
+    assert header2 == header
+    assert header2.pose_guess_kind == pose_guess and header2.extra == {"vendor": 1}
+    assert all(f.previous_T_current is None for f in frames2)
+
+
+def test_pose_guess_defaults_to_dead_reckoning_when_absent(tmp_path):
+    path = write_lines(tmp_path / "log.jsonl", [HEADER_OBJ, frame_obj(0)])
+    header, _, _ = read_segment_log(path)
+    assert header.pose_guess is None and header.pose_step_sigma is None
+    assert header.pose_guess_kind == "dead_reckoning"
+    write_segment_log(tmp_path / "again.jsonl", header, [])
+    first = json.loads((tmp_path / "again.jsonl").read_text().splitlines()[0])
+    assert "pose_guess" not in first and "pose_step_sigma" not in first
+    with pytest.raises(ValueError, match="pose_guess must be one of"):
+        SegmentLogHeader(camera=EUROC_LIKE_CAMERA, pose_guess="gps")
+
+
 def test_gzip_file_is_gzip_and_reproducible(tmp_path):
     header = SegmentLogHeader(camera=EUROC_LIKE_CAMERA)
     frames = sample_frames(np.random.default_rng(2))
@@ -188,6 +231,27 @@ MALFORMED = {
     ),
     "header not json": (["{not json"], 1, "not valid JSON"),
     "bad odometry sigma": ([dict(HEADER_OBJ, odometry_sigma=[0.1, 0.1])], 1, "odometry_sigma"),
+    "unknown pose guess": (
+        [dict(HEADER_OBJ, pose_guess="gps")],
+        1,
+        "pose_guess must be one of 'dead_reckoning', 'independent', got \"gps\"",
+    ),
+    "pose guess not a string": ([dict(HEADER_OBJ, pose_guess=["independent"])], 1, "pose_guess"),
+    "short pose step sigma": (
+        [dict(HEADER_OBJ, pose_step_sigma=[0.1] * 5)],
+        1,
+        "pose_step_sigma must be a list of 6 numbers",
+    ),
+    "negative pose step sigma": (
+        [dict(HEADER_OBJ, pose_step_sigma=[0.1] * 5 + [-0.1])],
+        1,
+        "pose_step_sigma must not be negative",
+    ),
+    "pose step sigma not a number": (
+        [dict(HEADER_OBJ, pose_step_sigma=[0.1] * 5 + ["x"])],
+        1,
+        "pose_step_sigma[5] must be a number",
+    ),
     "nan in segment": (
         [
             HEADER_OBJ,

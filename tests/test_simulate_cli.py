@@ -31,6 +31,12 @@ def test_help_lists_scenes_trajectories_and_knobs(capsys):
         "pixel_sigma",
         "outlier_rate",
         "--observations",
+        "warehouse",
+        "aisles",
+        "--pose-guesses",
+        "dead-reckoning",
+        "independent",
+        "--pose-sigma",
     ):
         assert word in text
 
@@ -109,6 +115,11 @@ def test_noise_free_flag(tmp_path):
         (["--miss-rate", "1.5"], "miss_rate"),
         (["--frames", "1"], "--frames"),
         (["--scene-size", "0"], "--scene-size"),
+        (["--pose-sigma", "0.1", "0.1", "0.1", "1", "1", "1"], "--pose-sigma"),
+        (
+            ["--pose-guesses", "independent", "--pose-sigma", "0.1", "0.1", "0.1", "1", "1", "-1"],
+            "--pose-sigma",
+        ),
     ],
 )
 def test_bad_arguments_give_a_one_line_error(tmp_path, capsys, argv, fragment):
@@ -161,3 +172,45 @@ def test_render_run_reports_progress_without_tty(tmp_path, capsys):
     assert "simulate: frame 3/3 (100%" in err
     header, frames, _ = read_segment_log(out)
     assert len(frames) == 3 and header.extra["generator"]["observations"] == "render"
+
+
+def _run(tmp_path, *argv):
+    out, gt = tmp_path / "log.jsonl", tmp_path / "gt.json"
+    assert main(["simulate", *argv, "--quiet", "--out", str(out), "--gt", str(gt)]) == 0
+    return read_segment_log(out)
+
+
+def test_pose_guess_flags(tmp_path):
+    step = ["0.001", "0.001", "0.001", "0.02", "0.02", "0.02"]
+    header, frames, _ = _run(
+        tmp_path, "--scene", "room", "--frames", "6", "--pose-guesses", "dead-reckoning",
+        "--odometry-sigma", *step,
+    )  # fmt: skip
+    assert header.pose_guess == "dead_reckoning" and header.odometry_sigma is None
+    assert header.pose_step_sigma == tuple(float(v) for v in step)
+    assert all(f.previous_T_current is None and f.world_T_camera is not None for f in frames)
+    config = ObservationConfig(odometry_sigma=tuple(float(v) for v in step))
+    library = simulate("room", frames=6, pose_guesses="dead_reckoning", config=config)
+    for a, b in zip(library.frames, frames, strict=True):
+        np.testing.assert_allclose(a.world_T_camera.matrix(), b.world_T_camera.matrix(), atol=1e-14)
+    header, frames, _ = _run(
+        tmp_path, "--scene", "room", "--frames", "6", "--pose-guesses", "independent",
+        "--pose-sigma", "0.01", "0.01", "0.01", "0.1", "0.1", "0.1",
+    )  # fmt: skip
+    assert header.pose_guess == "independent" and header.odometry_sigma is None
+    assert header.pose_sigma == (0.01, 0.01, 0.01, 0.1, 0.1, 0.1)
+    assert all(f.previous_T_current is None for f in frames)
+    header, frames, _ = _run(tmp_path, "--scene", "room", "--frames", "6")
+    assert header.pose_guess is None and header.odometry_sigma is not None
+    assert all(f.previous_T_current is not None for f in frames[1:])
+
+
+def test_warehouse_scene_from_the_command_line(tmp_path, capsys):
+    out, gt = tmp_path / "log.jsonl", tmp_path / "gt.json"
+    code = main(["simulate", "--scene", "warehouse", "--frames", "20", "--out", str(out),
+                 "--gt", str(gt)])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "scene warehouse" in printed and "trajectory aisles" in printed
+    header, frames, _ = read_segment_log(out)
+    assert len(frames) == 20 and header.extra["generator"]["trajectory"] == "aisles"

@@ -49,7 +49,9 @@ def _epilog() -> str:
     ]
     return "\n".join(
         [
-            "scenes [default trajectory] (--scene-size sets the number of segments):",
+            "scenes [default trajectory] (--scene-size sets the number of segments; without it",
+            "warehouse grows with --frames: the number of blocks, ~54 segments each, whose",
+            "aisles tour is walked at 5 cm per frame, about one block per 360 frames):",
             *scene_lines,
             "",
             "trajectories:",
@@ -57,6 +59,13 @@ def _epilog() -> str:
             "",
             "observation knobs (ObservationConfig):",
             *knob_lines,
+            "",
+            "pose guesses (--pose-guesses):",
+            "  odometry        odometry per frame and the dead-reckoned guess [default]",
+            "  dead-reckoning  the dead-reckoned guesses alone (header pose_guess dead_reckoning,",
+            "                  pose_step_sigma = --odometry-sigma, the noise of each step)",
+            "  independent     no odometry, each guess true * Exp(xi), xi ~ N(0, pose_sigma^2)",
+            "                  drawn per frame (GPS-like; --pose-sigma, header pose_sigma)",
             "",
             "example: linebackend simulate --scene room --frames 100 --seed 0 \\",
             "           --out room.jsonl.gz --gt room_gt.json",
@@ -113,6 +122,21 @@ def add_parser(subparsers) -> None:
         help="odometry noise per step (rad x3, m x3)",
     )
     parser.add_argument(
+        "--pose-guesses",
+        choices=["odometry", "dead-reckoning", "independent"],
+        default="odometry",
+        help="how pose information is given (see below)",
+    )
+    parser.add_argument(
+        "--pose-sigma",
+        type=float,
+        nargs=6,
+        default=None,
+        metavar=("RX", "RY", "RZ", "TX", "TY", "TZ"),
+        help="noise of an independent pose guess (rad x3, m x3; only with "
+        "--pose-guesses independent)",
+    )
+    parser.add_argument(
         "--noise-free",
         action="store_true",
         help="start from the noise-free config (the other knobs still override it)",
@@ -165,6 +189,11 @@ def run(args: argparse.Namespace) -> int:
     if args.scene_size is not None and args.scene_size < 1:
         raise InputError(f"--scene-size must be positive, got {args.scene_size}")
     config = config_from_args(args)
+    pose_guesses = args.pose_guesses.replace("-", "_")
+    if args.pose_sigma is not None and pose_guesses != "independent":
+        raise InputError("--pose-sigma needs --pose-guesses independent")
+    if args.pose_sigma is not None and not all(0 <= s < float("inf") for s in args.pose_sigma):
+        raise InputError("--pose-sigma must be finite and non-negative")
     stderr = sys.stderr
     tty = bool(getattr(stderr, "isatty", lambda: False)())
     long_run = args.frames >= LONG_RUN_FRAMES or args.observations == "render"
@@ -178,6 +207,8 @@ def run(args: argparse.Namespace) -> int:
         config=config,
         scene_size=args.scene_size,
         progress=progress,
+        pose_guesses=pose_guesses,
+        pose_sigma=args.pose_sigma,
     )
     progress.close()
     write_segment_log(args.out, log.header, log.frames)
