@@ -677,7 +677,7 @@ def _dock_door(c: _SegmentCollector, x: float, y: float, width: float = 3.0) -> 
 
 
 def _warehouse_walls(c: _SegmentCollector, g: dict, rng: np.random.Generator) -> None:
-    """Walls: floor edge, plinth and girt lines, building columns, doors, signs, dock doors."""
+    """Walls: floor edge and plinth lines, building columns, doors, signs, dock doors."""
     extent_x, y_min, y_max, aisle_x = g["extent_x"], g["y_min"], g["y_max"], g["aisle_x"]
     # corners anticlockwise from above: front (y_min), right (x = extent_x), back, left
     corners = [
@@ -687,7 +687,7 @@ def _warehouse_walls(c: _SegmentCollector, g: dict, rng: np.random.Generator) ->
     ]
     for wall in range(4):
         p, q = corners[wall], corners[(wall + 1) % 4]
-        for z in (0.0, 1.2, 2.7):
+        for z in (0.0, 1.2):
             c.add_broken(p + z * _UP, q + z * _UP, piece_m=6.0, gap_m=0.3)
     # building columns (the two edges of a 0.3 m pilaster): opposite every rack row on the back
     # wall, every ~5 m on the side walls
@@ -728,11 +728,11 @@ def warehouse(size: int | None, rng: np.random.Generator, blocks: int | None = N
     high, upright frames with a diagonal brace and a row sign at both ends, beams on both faces
     at 2 or 3 levels, floor markings along the faces; aisles are 2.9 m wide. The front cross
     aisle (5 m, dock doors in its wall, a stop line before the racks) and the back one (3.5 m,
-    doors and notice boards opposite the aisles) join them; the walls carry a floor edge, a
-    plinth and a girt line, building columns and signs. The racks are loaded: they are the
+    doors and notice boards opposite the aisles) join them; the walls carry a floor edge and a
+    plinth line, building columns and signs. The racks are loaded: they are the
     scene's ``obstacles``, which hide what is behind them in ``simulate``. The scene grows
-    along +x, one block (about 54 segments, 155 more for the rest) at a time: ``blocks`` sets
-    the number, else ``size`` (segments) gives ``max(1, round((size - 155) / 54))``, else
+    along +x, one block (about 51 segments, 153 more for the rest) at a time: ``blocks`` sets
+    the number, else ``size`` (segments) gives ``max(1, round((size - 153) / 51))``, else
     :data:`WAREHOUSE_DEFAULT_BLOCKS`; ``simulate`` without a size picks the blocks whose tour
     fits the frame count at 5 cm per frame (:func:`warehouse_blocks_for_frames`, about one block
     per 360 frames).
@@ -771,8 +771,8 @@ def warehouse(size: int | None, rng: np.random.Generator, blocks: int | None = N
 
 #: Segments of a warehouse: about ``_WAREHOUSE_FIXED_SEGMENTS`` + this many per block (measured
 #: means; they turn a size into a number of blocks and back).
-_WAREHOUSE_SEGMENTS_PER_BLOCK = 54
-_WAREHOUSE_FIXED_SEGMENTS = 155
+_WAREHOUSE_SEGMENTS_PER_BLOCK = 51
+_WAREHOUSE_FIXED_SEGMENTS = 153
 
 
 #: A scene builder: ``builder(size, rng) -> Scene``; ``size=None`` means the default size.

@@ -50,7 +50,7 @@ def _epilog() -> str:
     return "\n".join(
         [
             "scenes [default trajectory] (--scene-size sets the number of segments; without it",
-            "warehouse grows with --frames: the number of blocks, ~54 segments each, whose",
+            "warehouse grows with --frames: the number of blocks, ~51 segments each, whose",
             "aisles tour is walked at 5 cm per frame, about one block per 360 frames):",
             *scene_lines,
             "",
