@@ -193,13 +193,17 @@ class GraphConfig:
     #: Retry a pending track when its predicted uncertainty (all views, at its last candidate
     #: line) passes the gates; the prediction is made again when the track grew by this fraction.
     information_check_growth: float = 0.2
+    #: ... and the prediction must pass the gates scaled by this factor: admitting a line the
+    #: moment it reaches the gate admits it at its least certain (measured, noise-free
+    #: corridor: margin 1 gave ATE 0.78 m, growth retries alone 2.6 mm).
+    information_retry_margin: float = 0.7
     #: Segments farther than this outside the image (px) are skipped and counted.
     max_outside_px: float = 50.0
     #: A pending track gets a line-only estimate in the map (flagged weak when over the gates)
     #: when its uncertainty is within this many times the initialisation gates; beyond, its
     #: views determine it too weakly to map (reason ``uncertain``), and an information over
     #: :attr:`TriangulationConfig.degenerate_factor` times the gates is ``degenerate``.
-    line_only_gate_factor: float = 5.0
+    line_only_gate_factor: float = 2.5
 
 
 @dataclass(eq=False)
@@ -382,6 +386,12 @@ class GraphBuilder:
         self._triangulation = dataclasses.replace(
             config.exact_triangulation if sigma == 0.0 else config.triangulation,
             pixel_sigma=self.gate_sigma,
+        )
+        margin = config.information_retry_margin
+        self._retry_gates = dataclasses.replace(
+            self._triangulation,
+            max_direction_sigma_deg=margin * self._triangulation.max_direction_sigma_deg,
+            max_position_sigma_ratio=margin * self._triangulation.max_position_sigma_ratio,
         )
         self.records: list[FactorRecord] = []
         self.tracks = TrackBook()
@@ -622,34 +632,33 @@ class GraphBuilder:
     def _ready(self, track: Track, estimate, current) -> bool:
         """Whether a pending track should be tried now: its information has grown enough.
 
-        Never tried: at ``min_views`` distinct frames. Tried before with a candidate line:
-        the uncertainty of all its views at that line is predicted (no solve) whenever it
-        grew by :attr:`GraphConfig.information_check_growth`, and it is tried when the
-        prediction passes the gates (a revisit adds parallax). Otherwise (no candidate): when
-        it grew by :attr:`GraphConfig.retry_growth`.
+        At ``min_views`` distinct frames; then when it grew by :attr:`GraphConfig.retry_growth`
+        since the last attempt; and, between those, when the uncertainty of *all* its views at
+        its candidate line (the last attempt's) passes the gates scaled by
+        :attr:`GraphConfig.information_retry_margin` — a revisit that adds parallax — checked
+        (no solve) each time it grew by :attr:`GraphConfig.information_check_growth`.
         """
         n = len(track)
         if track.distinct_frames() < self._triangulation.min_views:
             return False
-        if track.last_attempt_views == 0:
+        if track.last_attempt_views == 0 or n >= track.last_attempt_views + max(
+                1, math.ceil(self.config.retry_growth * track.last_attempt_views)):
             return True
-        if track.candidate is not None:
-            step = max(2, math.ceil(self.config.information_check_growth * track.last_check_views))
-            if n < track.last_check_views + step:
-                return False
-            self.tracks.checked(track, n)
-            R, t, segments = self.views(track, range(n), estimate, current)  # noqa: N806
-            d, m = track.candidate
-            fits = np.abs(reprojection_errors_px(self.K, R, t, segments, d, m)).max(axis=1)
-            fits = fits <= self._triangulation.max_reprojection_px
-            if int(fits.sum()) < self._triangulation.min_views:
-                return n >= track.last_attempt_views + max(
-                    1, math.ceil(self.config.retry_growth * track.last_attempt_views))
-            u = line_uncertainty(self.K, R[fits], t[fits], segments[fits], d, m,
-                                 self._triangulation.pixel_sigma)
-            return uncertainty_status(u, self._triangulation) is TriangulationStatus.OK
-        return n >= track.last_attempt_views + max(
-            1, math.ceil(self.config.retry_growth * track.last_attempt_views))
+        if track.candidate is None:
+            return False
+        step = max(2, math.ceil(self.config.information_check_growth * track.last_check_views))
+        if n < track.last_check_views + step:
+            return False
+        self.tracks.checked(track, n)
+        R, t, segments = self.views(track, range(n), estimate, current)  # noqa: N806
+        d, m = track.candidate
+        fits = np.abs(reprojection_errors_px(self.K, R, t, segments, d, m)).max(axis=1)
+        fits = fits <= self._triangulation.max_reprojection_px
+        if int(fits.sum()) < self._triangulation.min_views:
+            return False
+        u = line_uncertainty(self.K, R[fits], t[fits], segments[fits], d, m,
+                             self._triangulation.pixel_sigma)
+        return uncertainty_status(u, self._retry_gates) is TriangulationStatus.OK
 
     def _ended_tracks(self) -> list[Track]:
         """Return the pending tracks that ended now (opt-in), to be tried once more.

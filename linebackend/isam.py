@@ -88,7 +88,11 @@ class IsamConfig:
     relinearize_threshold: float = 0.1
     relinearize_skip: int = 10
     outlier_chi2: float = CHI2_2DOF[0.999]
-    online_outlier_chi2: float = ONLINE_GATE_FACTOR * CHI2_2DOF[0.999]
+    #: ``None``: ``ONLINE_GATE_FACTOR × outlier_chi2``, except for a log weighted with the
+    #: tiny σ floor (σ = 0: exact segments), where the gate σ (1 px) is already 1000× the
+    #: factors' σ and the strict threshold applies online too (measured, noise-free corridor:
+    #: 16× let wrong early landmarks stay and gave ATE 0.40 m, 1× 7.9 mm)
+    online_outlier_chi2: float | None = None
     readmit_chi2: float = CHI2_2DOF[0.99]
     full_gate_every: int = 10
     final_relinearizations: int = 30
@@ -163,6 +167,12 @@ class IsamRunner:
         self.config = config
         self._stiff = builder.pixel_sigma < builder.gate_sigma
         self.isam, self._linearization_point = new_isam2(isam2_params(config, self._stiff))
+        if config.online_outlier_chi2 is not None:
+            self.online_outlier_chi2 = config.online_outlier_chi2
+        elif self._stiff:
+            self.online_outlier_chi2 = config.outlier_chi2
+        else:
+            self.online_outlier_chi2 = ONLINE_GATE_FACTOR * config.outlier_chi2
         self.estimate = gtsam.Values()
         self.updates: list[UpdateStats] = []
         self.outliers_removed = 0
@@ -199,7 +209,7 @@ class IsamRunner:
             self._gate(
                 None if full else increment.records,
                 readmit=full,
-                threshold=self.config.online_outlier_chi2,
+                threshold=self.online_outlier_chi2,
             )
         variables = self.estimate.size()
         relinearized = result.getVariablesRelinearized() if result is not None else variables

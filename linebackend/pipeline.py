@@ -45,7 +45,8 @@ from linebackend.graph import (
     orthonormal_from_line,
 )
 from linebackend.isam import IsamConfig, IsamRunner
-from linebackend.extent import ExtentConfig, line_extents
+from linebackend.extent import ExtentConfig, endpoint_lambdas, line_extents
+from linebackend.tracks import TrackReason
 from linebackend.map_io import LineMap, MapLine, MapPose, write_map, write_tum
 from linebackend.types import Frame, SegmentLogHeader
 
@@ -161,6 +162,35 @@ def _extents(builder: GraphBuilder, entries, estimate: gtsam.Values) -> list[np.
     """
     if not entries:
         return []
+    # An end is placed from rays at an angle to the line; an error δθ of the line moves it by
+    # about ρ·δθ / sin α, so a weak line (direction σ up to several degrees) takes its ends from
+    # steeper rays only (WEAK_LINE_MIN_RAY_ANGLE_DEG).
+    good = [i for i, (_, line) in enumerate(entries) if line.quality == "good"]
+    weak = [i for i, (_, line) in enumerate(entries) if line.quality != "good"]
+    out: list[np.ndarray] = [np.empty(0)] * len(entries)
+    for group, min_angle in ((good, ExtentConfig().min_ray_angle_deg),
+                             (weak, WEAK_LINE_MIN_RAY_ANGLE_DEG)):
+        for i, ends in zip(group, _extents_of(builder, [entries[i] for i in group], estimate,
+                                              min_angle), strict=True):
+            out[i] = ends
+    return out
+
+
+#: Smallest angle (deg) between a view's endpoint ray and a weak line for that view to place an
+#: end of it (measured on the room log, 5 % wrong associations: at the default 5°, weak lines
+#: had extents up to 11 m for a 2 m segment; see docs/backend.md).
+WEAK_LINE_MIN_RAY_ANGLE_DEG = 20.0
+#: A weak line whose extent is longer than this many times the median part one view saw has
+#: views that disagree along it (a wrong line in their common plane): not mapped (reason
+#: ``inconsistent``). Measured on the room log: such lines were 17–87° off while claiming a
+#: direction σ of 1–5° (their linearised uncertainty is not to be trusted).
+WEAK_LINE_MAX_SPAN_RATIO = 3.0
+
+
+def _extents_of(builder: GraphBuilder, entries, estimate: gtsam.Values,
+                min_ray_angle_deg: float) -> list[np.ndarray]:
+    if not entries:
+        return []
     rotations, centres, segments, index = [], [], [], []
     for i, (track, line) in enumerate(entries):
         R, t, segs = builder.views(track, list(line.observations), estimate)  # noqa: N806
@@ -171,11 +201,23 @@ def _extents(builder: GraphBuilder, entries, estimate: gtsam.Values) -> list[np.
     extents = line_extents(
         builder.K, np.concatenate(rotations), np.concatenate(centres), np.concatenate(segments),
         np.concatenate(index), np.array([line.d for _, line in entries]),
-        np.array([line.m for _, line in entries]), ExtentConfig(pixel_sigma=builder.gate_sigma),
+        np.array([line.m for _, line in entries]),
+        ExtentConfig(pixel_sigma=builder.gate_sigma, min_ray_angle_deg=min_ray_angle_deg),
     )
     out = []
-    for (_track, line), extent, t in zip(entries, extents, centres, strict=True):
+    for (_track, line), extent, t, R, segs in zip(  # noqa: N806
+            entries, extents, centres, rotations, segments, strict=True):
         ends = np.array(extent.endpoints_world, dtype=float)
+        if line.quality != "good":
+            # The views of a weak line must agree on the part of it they saw: a wrong line in
+            # the views' common plane (nearly degenerate views) meets their rays far apart.
+            lambdas, _, _, _ = endpoint_lambdas(builder.K, R, t, segs, line.d, line.m)
+            spans = np.abs(lambdas[:, 1] - lambdas[:, 0])
+            spans = spans[np.isfinite(spans)]
+            length = float(np.linalg.norm(ends[1] - ends[0])) if np.all(np.isfinite(ends)) else 0
+            if not len(spans) or length > WEAK_LINE_MAX_SPAN_RATIO * float(np.median(spans)):
+                out.append(None)
+                continue
         finite = np.all(np.isfinite(ends), axis=1)
         if finite.any() and not finite.all():
             ends[~finite] = ends[finite][0]
@@ -253,6 +295,10 @@ def _line_map(
     lines = []
     removed: list[list[int]] = []
     for (track, line, in_graph), extent in zip(entries, extents, strict=True):
+        if extent is None:  # a weak line whose views disagree along it
+            if not in_graph:
+                builder.tracks.attempt_failed(track, -1, TrackReason.INCONSISTENT, None)
+            continue
         covariance = line_covariances.get(track.line_id) if in_graph else None
         entry = _map_line(builder, track, line, extent, estimate, covariance, in_graph)
         if entry is None:

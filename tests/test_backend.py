@@ -350,7 +350,9 @@ def test_a_track_that_ends_is_tried_at_once_and_its_line_joins_the_online_map():
     builder, online, final = run(True)
     _, online_off, final_off = run(False)
     assert len(online) >= 1.5 * len(online_off)
-    assert abs(len(final) - len(final_off)) <= 0.1 * len(final_off)
+    # the final graph differs somewhat (lines admitted online keep their factors; without the
+    # option some of them are line-only estimates of the final map instead)
+    assert abs(len(final) - len(final_off)) <= 0.15 * len(final_off)
     frames = [int(f.frame) for f in log.frames]
     k = GraphConfig().track_end_frames
     ended = [t for t in builder.tracks.values()
