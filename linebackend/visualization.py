@@ -16,10 +16,9 @@ Conventions
   space has its origin at the top-left **corner** of that pixel. Everything 2-D (segments,
   reprojections) and the principal point are therefore shifted by
   :data:`PIXEL_CENTRE_OFFSET_PX` = +0.5 px, so the 2-D view and the 3-D frustum agree.
-- Lines are Plücker lines, unit direction ``d`` and moment ``m = p × d``. A landmark is drawn
-  as the **segment spanned by its observations**: every active observation's endpoint rays
-  are intersected (closest point) with the line, ``p0 + λ d`` with ``p0 = d × m``, and the
-  strip goes from the smallest to the largest finite λ (as in the pipeline's map).
+- Lines are Plücker lines, unit direction ``d`` and moment ``m = p × d``. A line is drawn
+  as its **extent**, computed as in the pipeline's map (:func:`map_extents`,
+  :mod:`linebackend.extent`): each end from the views that see it, on the line.
 
 What is logged where (see ``docs/rerun.md`` for the full table and the colours)
 ----------------------------------------------------------------------------------
@@ -31,12 +30,18 @@ iteration).
 - ``world/trajectory/estimate``, ``.../odometry`` (dead reckoning), ``.../groundtruth``:
   ``LineStrips3D`` of the camera centres up to the current frame.
 - ``world/camera``: ``Transform3D`` of the current pose; ``world/camera/image``: ``Pinhole``
-  (static) and the 2-D content: ``segments/inliers``, ``segments/outliers`` (removed by the χ²
-  gate or rejected by the triangulation), ``segments/unused`` (not (yet) a landmark,
-  unassociated, or dropped), ``reprojections`` (the current estimate of each landmark observed
-  in the frame, drawn between the feet of the observed endpoints on the projected line).
-- ``world/lines/estimate``: ``LineStrips3D`` of the landmarks, ``labels`` = line ids,
-  coloured by :class:`LineColouring`.
+  (static) and the 2-D content, one class per observation state: ``segments/inliers``
+  (active), ``segments/outliers`` (removed by the χ² gate or rejected by the
+  initialisation), ``segments/duplicates`` (another segment of the id in the frame fits
+  better), ``segments/unused`` (pending: not (yet) a landmark; unassociated; skipped far
+  outside the image), ``reprojections`` (each drawn line observed in the frame, between the
+  feet of the observed endpoints on the projected line; weak lines violet).
+- The estimated lines, by quality flag (``MapLine.quality``, ``MapLine.in_graph``):
+  ``world/lines/estimate`` the graph's landmarks of quality good (coloured by
+  :class:`LineColouring`), ``world/lines/line_only`` the line-only estimates of quality good
+  (same colours, thinner; only in a finished map: ``refine --rrd`` and the replay's last
+  step), ``world/lines/weak`` every weak line, landmark or line-only (violet, thin). Labels
+  ``"<id> <good|weak> <landmark|line-only>"`` (:func:`line_label`).
 - ``plots/<name>``: ``Scalars`` (styled once with ``SeriesLines``), names in
   :data:`PLOT_NAMES`.
 """
@@ -50,7 +55,7 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -62,10 +67,18 @@ from linebackend.batch import BatchConfig, active_graph, run_batch
 from linebackend.errors import LineBackendError
 from linebackend.evaluation import evaluate, point_line_distance, umeyama_alignment
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key
-from linebackend.graph import GraphBuilder, GraphConfig, ObservationState, line_from_orthonormal
+from linebackend.graph import (
+    GOOD,
+    WEAK,
+    GraphBuilder,
+    GraphConfig,
+    LineEstimate,
+    ObservationState,
+    Track,
+)
 from linebackend.isam import IsamConfig, IsamRunner, UpdateStats
 from linebackend.map_io import LineMap
-from linebackend.triangulation import endpoint_points_on_line, line_uncertainty
+from linebackend.pipeline import _extents as pipeline_extents
 from linebackend.types import UNASSOCIATED_TRACK_ID, Frame, GroundTruth, SegmentLogHeader
 
 #: Shift from the log's pixel convention (origin at the centre of the top-left pixel) to
@@ -85,9 +98,18 @@ CAMERA = "world/camera"
 IMAGE = "world/camera/image"
 SEGMENTS_INLIERS = "world/camera/image/segments/inliers"
 SEGMENTS_OUTLIERS = "world/camera/image/segments/outliers"
+SEGMENTS_DUPLICATES = "world/camera/image/segments/duplicates"
 SEGMENTS_UNUSED = "world/camera/image/segments/unused"
 REPROJECTIONS = "world/camera/image/reprojections"
+#: The graph's landmarks of quality "good".
 LINES_ESTIMATE = "world/lines/estimate"
+#: Line-only estimates (tracks that are not landmarks, estimated at the final poses) of
+#: quality "good"; only in a finished map (``refine --rrd``, the replay's last step).
+LINES_LINE_ONLY = "world/lines/line_only"
+#: Weak lines, landmarks and line-only estimates (uncertainty above the initialisation gates).
+LINES_WEAK = "world/lines/weak"
+#: The entities of the estimated lines.
+LINE_ENTITIES = (LINES_ESTIMATE, LINES_LINE_ONLY, LINES_WEAK)
 LINES_GROUNDTRUTH = "world/lines/groundtruth"
 PLOTS = "plots"
 
@@ -95,6 +117,7 @@ PLOTS = "plots"
 PLOT_NAMES: dict[str, tuple[str, tuple[int, int, int]]] = {
     "reprojection_rmse_px": ("reprojection RMSE [px]", (230, 120, 30)),
     "landmarks": ("landmarks", (40, 160, 220)),
+    "weak_lines": ("weak lines drawn", (190, 80, 255)),
     "outliers": ("outliers removed (cumulative)", (220, 50, 50)),
     "update_ms": ("iSAM2 update [ms]", (150, 90, 200)),
     "cost": ("graph error (½ Σ whitened²)", (120, 120, 120)),
@@ -110,8 +133,17 @@ COLOUR_TRUE_LINES = (150, 150, 150)
 COLOUR_INLIER = (40, 220, 70)
 COLOUR_OUTLIER = (255, 40, 40)
 COLOUR_UNUSED = (140, 140, 140)
+COLOUR_DUPLICATE = (235, 200, 0)
 COLOUR_REPROJECTION = (0, 200, 255)
 COLOUR_UNKNOWN = (200, 200, 200)
+#: Weak lines (3-D and their reprojections) are violet whatever the colouring.
+COLOUR_WEAK = (190, 80, 255)
+#: Line radii (ui points): landmarks, line-only and weak lines.
+RADIUS_LANDMARK = 2.0
+RADIUS_THIN = 1.0
+
+KIND_LANDMARK = "landmark"
+KIND_LINE_ONLY = "line-only"
 
 #: Colour scale of :attr:`LineColouring.UNCERTAINTY`: perpendicular position σ (m) at full red.
 UNCERTAINTY_FULL_SCALE_M = 0.10
@@ -164,14 +196,26 @@ def ramp_colours(values: np.ndarray, full_scale: float) -> np.ndarray:
 # --------------------------------------------------------------------------- snapshots
 
 
+def line_kind(in_graph: bool) -> str:
+    """``"landmark"`` (a line of the graph) or ``"line-only"`` (estimated at fixed poses)."""
+    return KIND_LANDMARK if in_graph else KIND_LINE_ONLY
+
+
+def line_label(line_id: int, quality: str, in_graph: bool) -> str:
+    """Return the label of a drawn line, ``"<id> <good|weak> <landmark|line-only>"``."""
+    return f"{int(line_id)} {quality} {line_kind(bool(in_graph))}"
+
+
 @dataclass(frozen=True, eq=False)
 class LandmarkSnapshot:
-    """Estimated lines at one instant.
+    """Estimated lines at one instant (the graph's landmarks and line-only estimates).
 
     ``directions`` / ``moments`` are ``(n, 3)`` (unit d, m = p × d), ``endpoints_world`` is
-    ``(n, 2, 3)`` (the extent spanned by the observations), ``position_sigma_m`` ``(n,)``
-    the perpendicular position σ (poses held fixed; NaN if unknown), ``tangent_sigma`` the
-    largest σ of a map's 4×4 covariance (NaN if none).
+    ``(n, 2, 3)`` (the extent, :mod:`linebackend.extent`, as in the map), ``position_sigma_m``
+    ``(n,)`` the perpendicular position σ (poses held fixed; NaN if unknown), ``tangent_sigma``
+    the largest σ of a map's 4×4 covariance (NaN if none), ``quality`` ``(n,)`` ``"good"`` or
+    ``"weak"`` (:class:`linebackend.map_io.MapLine`), ``in_graph`` ``(n,)`` whether the line is
+    a landmark of the graph (else a line-only estimate at fixed poses).
     """
 
     line_ids: np.ndarray
@@ -180,6 +224,8 @@ class LandmarkSnapshot:
     endpoints_world: np.ndarray
     position_sigma_m: np.ndarray
     tangent_sigma: np.ndarray
+    quality: np.ndarray
+    in_graph: np.ndarray
 
     @staticmethod
     def empty() -> LandmarkSnapshot:
@@ -191,7 +237,21 @@ class LandmarkSnapshot:
             np.zeros((0, 2, 3)),
             np.zeros(0),
             np.zeros(0),
+            np.zeros(0, dtype=object),
+            np.zeros(0, dtype=bool),
         )
+
+    @property
+    def weak(self) -> np.ndarray:
+        """``(n,)`` bool: the lines flagged weak."""
+        return np.array([q == WEAK for q in self.quality], dtype=bool)
+
+    def labels(self) -> list[str]:
+        """:func:`line_label` of every line."""
+        return [
+            line_label(j, q, g)
+            for j, q, g in zip(self.line_ids.tolist(), self.quality, self.in_graph, strict=True)
+        ]
 
 
 @dataclass(frozen=True, eq=False)
@@ -213,90 +273,88 @@ class MapSnapshot:
         return np.array([np.asarray(p.translation(), dtype=float) for p in self.world_T_camera])
 
 
-def observation_extent(
-    K: np.ndarray,  # noqa: N803
-    world_T_cameras: Sequence[gtsam.Pose3],
-    segments_px: np.ndarray,
-    d: np.ndarray,
-    m: np.ndarray,
-) -> np.ndarray | None:
-    """``(2, 3)`` extent of the line (d, m) spanned by the observed segments, or ``None``.
+def map_extents(
+    builder: GraphBuilder, entries: Sequence[tuple[Track, LineEstimate]], values: gtsam.Values
+) -> list[np.ndarray | None]:
+    """``(2, 3)`` extents of lines from the views their estimates use, exactly as in the map.
 
-    Each endpoint ray's closest point on the line is ``p0 + λ d`` (``p0 = d × m``); endpoints
-    with a non-finite λ (ray parallel to the line) are ignored — the same rule as the map
-    written by :mod:`linebackend.pipeline`.
+    The pipeline's own rule (:mod:`linebackend.extent` in one pass, steeper rays for weak
+    lines, the map's fallbacks; ``None`` for a weak line whose views disagree along it, which
+    the map leaves out). It is module-private in :mod:`linebackend.pipeline`; it is called,
+    not copied, so that the recording cannot drift from the map.
     """
-    if len(world_T_cameras) == 0:
-        return None
-    matrices = np.array([p.matrix() for p in world_T_cameras])
-    lambdas, _depths = endpoint_points_on_line(
-        K, matrices[:, :3, :3], matrices[:, :3, 3], segments_px, d, m
-    )
-    values = lambdas[np.isfinite(lambdas)]
-    if len(values) == 0:
-        return None
-    p0 = np.cross(d, m)
-    return np.array([p0 + values.min() * d, p0 + values.max() * d])
+    return pipeline_extents(builder, list(entries), values)
 
 
-def snapshot_from_values(builder: GraphBuilder, values: gtsam.Values) -> MapSnapshot:
-    """Poses and landmarks of ``builder``'s graph at ``values`` (an iSAM2 or LM estimate)."""
+def snapshot_from_values(
+    builder: GraphBuilder,
+    values: gtsam.Values,
+    line_only: Mapping[int, LineEstimate] | None = None,
+) -> MapSnapshot:
+    """Poses and lines of ``builder``'s graph at ``values`` (an iSAM2 or LM estimate).
+
+    The landmarks are :meth:`GraphBuilder.line_estimate` at ``values`` (a landmark with fewer
+    than 2 active observations is not drawn, as in the map), with its quality flag;
+    ``line_only`` adds the line-only estimates of the other tracks
+    (:meth:`GraphBuilder.line_only_estimates`, made once after the final convergence, as the
+    pipeline does). Extents as the map's (:func:`map_extents`).
+    """
     frames = [f for f in builder.frames if values.exists(pose_key(f))]
     poses = {f: values.atPose3(pose_key(f)) for f in frames}
-    ids, dirs, moms, extents, sigmas = [], [], [], [], []
+    entries: list[tuple[Track, LineEstimate, bool]] = []
     pairs: list[tuple[int, int]] = []
-    no_extent = 0
+    not_drawn = 0
     for line_id in builder.landmarks():
         if not values.exists(line_u_key(line_id)) or not values.exists(line_w_key(line_id)):
             continue
-        d, m = line_from_orthonormal(
-            values.atRot3(line_u_key(line_id)), values.atRot2(line_w_key(line_id))
-        )
         track = builder.tracks[line_id]
-        active = [
-            obs
-            for obs, state in enumerate(track.states)
-            if state is ObservationState.ACTIVE and track.frames[obs] in poses
-        ]
-        pairs.extend((line_id, obs) for obs in active)
-        cams = [poses[track.frames[obs]] for obs in active]
-        segments = np.array([track.segments_px[obs] for obs in active]).reshape(-1, 4)
-        extent = observation_extent(builder.K, cams, segments, d, m)
-        if extent is None:
-            no_extent += 1
+        pairs.extend(
+            (line_id, obs)
+            for obs in track.observations_in(ObservationState.ACTIVE)
+            if track.frames[obs] in poses
+        )
+        line = builder.line_estimate(line_id, values)
+        if line is None or not all(track.frames[k] in poses for k in line.observations):
+            not_drawn += 1
             continue
-        matrices = np.array([p.matrix() for p in cams])
-        sigma = line_uncertainty(
-            builder.K, matrices[:, :3, :3], matrices[:, :3, 3], segments, d, m, builder.pixel_sigma
-        ).position_sigma_m
-        ids.append(line_id)
-        dirs.append(d)
-        moms.append(m)
-        extents.append(extent)
-        sigmas.append(sigma if math.isfinite(sigma) else math.nan)
+        entries.append((track, line, True))
+    for line_id, line in sorted((line_only or {}).items()):
+        entries.append((builder.tracks[line_id], line, False))
+    extents = map_extents(builder, [(t, ln) for t, ln, _ in entries], values)
+    kept = [
+        (entry, extent)
+        for entry, extent in zip(entries, extents, strict=True)
+        if extent is not None
+        and np.all(np.isfinite(entry[1].d))
+        and np.all(np.isfinite(entry[1].m))
+        and np.all(np.isfinite(extent))
+    ]
+    not_drawn += len(entries) - len(kept)
     rmse = math.nan
     if pairs:
         squared = builder.squared_errors_px(pairs, values)
         rmse = float(np.sqrt(np.sum(squared) / (2 * len(pairs))))
-    landmarks = (
-        LandmarkSnapshot(
-            np.array(ids, dtype=np.int64),
-            np.array(dirs),
-            np.array(moms),
-            np.array(extents),
-            np.array(sigmas, dtype=float),
-            np.full(len(ids), math.nan),
+    if kept:
+        sigmas = [line.uncertainty.position_sigma_m for (_, line, _), _ in kept]
+        landmarks = LandmarkSnapshot(
+            np.array([track.line_id for (track, _, _), _ in kept], dtype=np.int64),
+            np.array([line.d for (_, line, _), _ in kept], dtype=float),
+            np.array([line.m for (_, line, _), _ in kept], dtype=float),
+            np.array([extent for _, extent in kept], dtype=float),
+            np.array([s if math.isfinite(s) else math.nan for s in sigmas], dtype=float),
+            np.full(len(kept), math.nan),
+            np.array([line.quality for (_, line, _), _ in kept], dtype=object),
+            np.array([in_graph for (_, _, in_graph), _ in kept], dtype=bool),
         )
-        if ids
-        else LandmarkSnapshot.empty()
-    )
+    else:
+        landmarks = LandmarkSnapshot.empty()
     return MapSnapshot(
         frames=np.array(frames, dtype=np.int64),
         world_T_camera=tuple(poses[f] for f in frames),
         landmarks=landmarks,
         reprojection_rmse_px=rmse,
         active_observations=len(pairs),
-        lines_without_extent=no_extent,
+        lines_without_extent=not_drawn,
     )
 
 
@@ -320,6 +378,8 @@ def snapshot_from_map(line_map: LineMap) -> MapSnapshot:
             np.array([ln.endpoints_world for ln in lines], dtype=float),
             np.full(len(lines), math.nan),
             tangent,
+            np.array([WEAK if ln.quality == WEAK else GOOD for ln in lines], dtype=object),
+            np.array([bool(ln.in_graph) for ln in lines], dtype=bool),
         )
     else:
         landmarks = LandmarkSnapshot.empty()
@@ -378,7 +438,8 @@ class FrameImage:
     """2-D content of one frame (pixels in the log's convention, before the +0.5 shift).
 
     Each array is ``(n, 4)`` ``[x1, y1, x2, y2]``; ``reprojection_ids`` are the line ids of
-    the rows of ``reprojections_px``.
+    the rows of ``reprojections_px``, ``reprojection_labels`` their :func:`line_label`,
+    ``reprojection_weak`` whether the line is weak.
     """
 
     inliers_px: np.ndarray
@@ -386,6 +447,9 @@ class FrameImage:
     unused_px: np.ndarray
     reprojections_px: np.ndarray
     reprojection_ids: np.ndarray
+    duplicates_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    reprojection_labels: tuple[str, ...] = ()
+    reprojection_weak: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
 
 def image_line(
@@ -414,49 +478,91 @@ def foot_points(line: np.ndarray, segment_px: np.ndarray) -> np.ndarray | None:
     return result if np.all(np.isfinite(result)) else None
 
 
-def frame_image(builder: GraphBuilder, frame: Frame, values: gtsam.Values) -> FrameImage:
-    """Classify the segments of ``frame`` by the state of their observation, reproject lines."""
-    f = int(frame.frame)
-    inliers, outliers, unused, reprojections, reprojection_ids = [], [], [], [], []
-    pose = values.atPose3(pose_key(f)) if values.exists(pose_key(f)) else None
-    seen: set[int] = set()
-    for track_id, segment in zip(frame.track_ids.tolist(), frame.segments_px, strict=True):
-        track = builder.tracks.get(int(track_id))
-        if track_id == UNASSOCIATED_TRACK_ID or track is None or track_id in seen:
-            unused.append(segment)
-            continue
-        seen.add(track_id)
-        obs = max((i for i, g in enumerate(track.frames) if g == f), default=-1)
-        state = track.states[obs] if obs >= 0 else ObservationState.PENDING
-        if state is ObservationState.ACTIVE:
-            inliers.append(segment)
-        elif state in (ObservationState.REMOVED, ObservationState.REJECTED):
-            outliers.append(segment)
-        else:
-            unused.append(segment)
-        if (
-            pose is not None
-            and state
-            in (ObservationState.ACTIVE, ObservationState.REMOVED, ObservationState.REJECTED)
-            and values.exists(line_u_key(track_id))
-        ):
-            d, m = line_from_orthonormal(
-                values.atRot3(line_u_key(track_id)), values.atRot2(line_w_key(track_id))
-            )
-            feet = foot_points(image_line(builder.K, pose, d, m), np.asarray(segment, float))
-            if feet is not None:
-                reprojections.append(feet)
-                reprojection_ids.append(track_id)
+def observation_index(track: Track, frame: int, row: int) -> int | None:
+    """Index of the observation of ``track`` at (``frame``, file ``row``), or ``None``.
 
-    def rows(items: list) -> np.ndarray:
+    The observations of one frame are consecutive (added together), and those of the current
+    or last frame at the end: the search runs back from the end and stops past the frame's.
+    """
+    inside = False
+    for k in range(len(track) - 1, -1, -1):
+        if track.frames[k] == frame:
+            inside = True
+            if track.rows[k] == row:
+                return k
+        elif inside:
+            break
+    return None
+
+
+def frame_image(
+    builder: GraphBuilder,
+    frame: Frame,
+    values: gtsam.Values,
+    snapshot: MapSnapshot | None = None,
+) -> FrameImage:
+    """Classify the segments of ``frame`` by the state of their observation, reproject lines.
+
+    Each segment is the observation (frame, row) of its track (``Track.rows``; several
+    segments of one id in a frame are several observations): ``ACTIVE`` → inliers, ``REMOVED``
+    / ``REJECTED`` → outliers, ``DUPLICATE`` → duplicates; ``PENDING``, unassociated and
+    skipped segments (far outside the image) → unused. Every segment of a track drawn in
+    ``snapshot`` (default: :func:`snapshot_from_values` at ``values``) gets a reprojection:
+    the line projected with the frame's pose in ``values``, between the feet of the segment's
+    endpoints.
+    """
+    if snapshot is None:
+        snapshot = snapshot_from_values(builder, values)
+    f = int(frame.frame)
+    classes: dict[str, list] = {"inliers": [], "outliers": [], "duplicates": [], "unused": []}
+    reprojections, ids, labels, weak = [], [], [], []
+    pose = values.atPose3(pose_key(f)) if values.exists(pose_key(f)) else None
+    lm = snapshot.landmarks
+    drawn = {int(j): k for k, j in enumerate(lm.line_ids.tolist())}
+    line_labels = lm.labels()
+    is_weak = lm.weak
+    rows = getattr(frame, "rows", None)
+    for index, (track_id, segment) in enumerate(
+        zip(frame.track_ids.tolist(), frame.segments_px, strict=True)
+    ):
+        track_id = int(track_id)
+        track = builder.tracks.get(track_id) if track_id != UNASSOCIATED_TRACK_ID else None
+        row = index if rows is None else int(rows[index])
+        obs = observation_index(track, f, row) if track is not None else None
+        state = track.states[obs] if obs is not None else None
+        if state is ObservationState.ACTIVE:
+            classes["inliers"].append(segment)
+        elif state in (ObservationState.REMOVED, ObservationState.REJECTED):
+            classes["outliers"].append(segment)
+        elif state is ObservationState.DUPLICATE:
+            classes["duplicates"].append(segment)
+        else:
+            classes["unused"].append(segment)
+        k = drawn.get(track_id)
+        if pose is None or obs is None or k is None:
+            continue
+        feet = foot_points(
+            image_line(builder.K, pose, lm.directions[k], lm.moments[k]),
+            np.asarray(segment, float),
+        )
+        if feet is not None:
+            reprojections.append(feet)
+            ids.append(track_id)
+            labels.append(line_labels[k])
+            weak.append(bool(is_weak[k]))
+
+    def as_rows(items: list) -> np.ndarray:
         return np.array(items, dtype=float).reshape(-1, 4)
 
     return FrameImage(
-        rows(inliers),
-        rows(outliers),
-        rows(unused),
-        rows(reprojections),
-        np.array(reprojection_ids, dtype=np.int64),
+        as_rows(classes["inliers"]),
+        as_rows(classes["outliers"]),
+        as_rows(classes["unused"]),
+        as_rows(reprojections),
+        np.array(ids, dtype=np.int64),
+        duplicates_px=as_rows(classes["duplicates"]),
+        reprojection_labels=tuple(labels),
+        reprojection_weak=np.array(weak, dtype=bool),
     )
 
 
@@ -476,7 +582,7 @@ def default_blueprint(with_groundtruth: bool, iterations: bool = False) -> Any:
     """3-D view, image view and plots (one time-series view per quantity)."""
     import rerun.blueprint as rrb
 
-    names = ["reprojection_rmse_px", "landmarks"]
+    names = ["reprojection_rmse_px", "landmarks", "weak_lines"]
     names += ["cost"] if iterations else ["outliers", "update_ms"]
     if with_groundtruth:
         names += ["ate_m", "line_angle_deg", "line_distance_m"]
@@ -668,19 +774,29 @@ class RerunRecorder:
         rr = self._rr
         self._strip(TRAJECTORY_ESTIMATE, snapshot.positions_world, COLOUR_ESTIMATE)
         lm = snapshot.landmarks
-        if len(lm.line_ids):
+        colours = line_colours(snapshot, colouring, groundtruth)
+        labels = lm.labels()
+        weak = lm.weak
+        classes = (
+            (LINES_ESTIMATE, ~weak & lm.in_graph, RADIUS_LANDMARK),
+            (LINES_LINE_ONLY, ~weak & ~lm.in_graph, RADIUS_THIN),
+            (LINES_WEAK, weak, RADIUS_THIN),
+        )
+        for entity, mask, radius in classes:
+            index = np.flatnonzero(mask)
+            if len(index) == 0:
+                self.rec.log(entity, rr.Clear(recursive=False))
+                continue
             self.rec.log(
-                LINES_ESTIMATE,
+                entity,
                 rr.LineStrips3D(
-                    list(lm.endpoints_world),
-                    colors=line_colours(snapshot, colouring, groundtruth),
-                    labels=[str(j) for j in lm.line_ids.tolist()],
+                    [lm.endpoints_world[k] for k in index],
+                    colors=[COLOUR_WEAK] * len(index) if entity == LINES_WEAK else colours[index],
+                    labels=[labels[k] for k in index],
                     show_labels=False,
-                    radii=rr.Radius.ui_points(2.0),
+                    radii=rr.Radius.ui_points(radius),
                 ),
             )
-        else:
-            self.rec.log(LINES_ESTIMATE, rr.Clear(recursive=False))
         if groundtruth is not None:
             frames = [int(f) for f in snapshot.frames if int(f) in groundtruth.poses]
             self._strip(
@@ -713,24 +829,28 @@ class RerunRecorder:
     def log_image(self, image: FrameImage) -> None:
         """Segments of the current frame and the reprojections (shifted to Rerun's pixels)."""
         rr = self._rr
-        for entity, rows, colour in (
-            (SEGMENTS_INLIERS, image.inliers_px, COLOUR_INLIER),
-            (SEGMENTS_OUTLIERS, image.outliers_px, COLOUR_OUTLIER),
-            (SEGMENTS_UNUSED, image.unused_px, COLOUR_UNUSED),
-            (REPROJECTIONS, image.reprojections_px, COLOUR_REPROJECTION),
+        reprojection_colours = [
+            COLOUR_WEAK if weak else COLOUR_REPROJECTION for weak in image.reprojection_weak
+        ]
+        if len(reprojection_colours) != len(image.reprojections_px):
+            reprojection_colours = [COLOUR_REPROJECTION] * len(image.reprojections_px)
+        reprojection_labels = list(image.reprojection_labels) or [
+            str(j) for j in image.reprojection_ids.tolist()
+        ]
+        for entity, rows, colours, labels in (
+            (SEGMENTS_INLIERS, image.inliers_px, COLOUR_INLIER, None),
+            (SEGMENTS_OUTLIERS, image.outliers_px, COLOUR_OUTLIER, None),
+            (SEGMENTS_DUPLICATES, image.duplicates_px, COLOUR_DUPLICATE, None),
+            (SEGMENTS_UNUSED, image.unused_px, COLOUR_UNUSED, None),
+            (REPROJECTIONS, image.reprojections_px, reprojection_colours, reprojection_labels),
         ):
             if len(rows):
                 strips = (rows.reshape(-1, 2, 2) + PIXEL_CENTRE_OFFSET_PX).astype(np.float32)
-                labels = (
-                    [str(j) for j in image.reprojection_ids.tolist()]
-                    if entity == REPROJECTIONS
-                    else None
-                )
                 self.rec.log(
                     entity,
                     rr.LineStrips2D(
                         list(strips),
-                        colors=[colour] * len(rows),
+                        colors=[colours] * len(rows) if isinstance(colours, tuple) else colours,
                         labels=labels,
                         show_labels=False,
                         radii=rr.Radius.ui_points(1.5),
@@ -797,7 +917,9 @@ def replay_isam(
     """Run iSAM2 frame by frame and log the state after every update on the ``frame`` timeline.
 
     After the last frame, :meth:`IsamRunner.finish` (final gate and relinearisations) is
-    logged at ``frame = last + 1``.
+    logged at ``frame = last + 1``, with the line-only estimates of the tracks that are not
+    landmarks (:meth:`GraphBuilder.line_only_estimates`, as the pipeline's map): the lines
+    there are those of ``refine``'s map, with their quality flags.
     """
     if not frames:
         raise LineBackendError("the log holds no frames")
@@ -815,17 +937,18 @@ def replay_isam(
         recorder.log_scalar("update_ms", 1e3 * stats.update_seconds)
         if runner.estimate.exists(pose_key(frame.frame)):
             recorder.log_camera(runner.estimate.atPose3(pose_key(frame.frame)))
-        recorder.log_image(frame_image(builder, frame, runner.estimate))
+        recorder.log_image(frame_image(builder, frame, runner.estimate, snapshot))
         logged.append(int(frame.frame))
         if on_step is not None:
             on_step(int(frame.frame), runner)
     runner.finish()
     final_frame = int(frames[-1].frame) + 1
     recorder.set_frame(final_frame)
-    snapshot = snapshot_from_values(builder, runner.estimate)
+    line_only = builder.line_only_estimates(runner.estimate)
+    snapshot = snapshot_from_values(builder, runner.estimate, line_only)
     _log_state(recorder, builder, snapshot, colouring, groundtruth)
     recorder.log_scalar("outliers", runner.outliers_removed)
-    recorder.log_image(frame_image(builder, frames[-1], runner.estimate))
+    recorder.log_image(frame_image(builder, frames[-1], runner.estimate, snapshot))
     logged.append(final_frame)
     return ReplayResult(
         builder, snapshot, runner=runner, values=runner.estimate, frames_logged=logged
@@ -835,10 +958,16 @@ def replay_isam(
 def _log_state(recorder, builder, snapshot, colouring, groundtruth) -> None:
     recorder.log_map(snapshot, colouring, groundtruth)
     recorder.log_odometry(_odometry_positions(builder))
-    recorder.log_scalar("reprojection_rmse_px", snapshot.reprojection_rmse_px)
-    recorder.log_scalar("landmarks", len(snapshot.landmarks.line_ids))
+    _log_counts(recorder, snapshot)
     if groundtruth is not None:
         recorder.log_accuracy(snapshot, groundtruth)
+
+
+def _log_counts(recorder, snapshot: MapSnapshot) -> None:
+    """Reprojection RMSE, landmarks drawn (lines of the graph), weak lines drawn."""
+    recorder.log_scalar("reprojection_rmse_px", snapshot.reprojection_rmse_px)
+    recorder.log_scalar("landmarks", int(np.count_nonzero(snapshot.landmarks.in_graph)))
+    recorder.log_scalar("weak_lines", int(np.count_nonzero(snapshot.landmarks.weak)))
 
 
 def build_batch_graph(
@@ -953,8 +1082,7 @@ def record_refinement(
             recorder.set_iteration(iteration)
             snapshot = snapshot_from_map(current)
             recorder.log_map(snapshot, colouring, groundtruth)
-            recorder.log_scalar("reprojection_rmse_px", snapshot.reprojection_rmse_px)
-            recorder.log_scalar("landmarks", len(snapshot.landmarks.line_ids))
+            _log_counts(recorder, snapshot)
             if groundtruth is not None:
                 recorder.log_accuracy(snapshot, groundtruth)
             if snapshot.world_T_camera:

@@ -1,9 +1,10 @@
 """Tests of the Rerun recordings: read the .rrd back and check what it holds.
 
 Recordings are read with ``rerun.chunk.RrdReader`` (rerun-sdk 0.41) and compared with
-independent computations: a second, separately run iSAM2 on the same frames, the map of
-:mod:`linebackend.pipeline`, the ground truth of the synthetic log (projected by hand through
-the logged transform and pinhole), and ``graph.error`` of the batch graph.
+independent computations: a second, separately run iSAM2 on the same frames (its poses, lines,
+observation states and residuals), the map of :mod:`linebackend.pipeline` (lines, extents,
+quality flags), the ground truth of the synthetic log (projected by hand through the logged
+transform and pinhole), and ``graph.error`` of the batch graph.
 """
 
 from __future__ import annotations
@@ -22,8 +23,8 @@ import pytest
 from linebackend import visualization as viz
 from linebackend.batch import active_graph
 from linebackend.datasets.synthetic import ObservationConfig, simulate
-from linebackend.factors.keys import pose_key
-from linebackend.graph import GraphBuilder
+from linebackend.factors.keys import line_u_key, line_w_key, pose_key
+from linebackend.graph import GraphBuilder, line_from_orthonormal
 from linebackend.isam import IsamRunner
 from linebackend.pipeline import Mode, RefineConfig, refine_frames
 
@@ -75,9 +76,76 @@ class Recording:
 
 
 def labelled_strips(rec: Recording, entity: str, timeline: str, time: int) -> dict[int, np.ndarray]:
-    strips = rec.series(entity, "LineStrips3D:strips", timeline)[time]
-    labels = rec.series(entity, "LineStrips3D:labels", timeline)[time]
-    return {int(label): np.array(strip) for label, strip in zip(labels, strips, strict=True)}
+    """``{line id: (2, 3) strip}`` of one line entity at one time (empty when cleared)."""
+    strips = rec.series(entity, "LineStrips3D:strips", timeline).get(time, [])
+    labels = rec.series(entity, "LineStrips3D:labels", timeline).get(time, [])
+    assert len(strips) == len(labels), entity
+    return {
+        int(label.split()[0]): np.array(strip) for label, strip in zip(labels, strips, strict=True)
+    }
+
+
+def drawn_lines(rec: Recording, timeline: str, time: int) -> dict[int, dict]:
+    """Every estimated line at one time, from all line entities: strip, label, entity, colour."""
+    out: dict[int, dict] = {}
+    for entity in (viz.LINES_ESTIMATE, viz.LINES_LINE_ONLY, viz.LINES_WEAK):
+        strips = rec.series(entity, "LineStrips3D:strips", timeline).get(time, [])
+        labels = rec.series(entity, "LineStrips3D:labels", timeline).get(time, [])
+        colours = rec.series(entity, "LineStrips3D:colors", timeline).get(time, [])
+        radii = rec.series(entity, "LineStrips3D:radii", timeline).get(time, [])
+        assert len(strips) == len(labels) == len(colours), entity
+        for k, (label, strip) in enumerate(zip(labels, strips, strict=True)):
+            line_id = int(label.split()[0])
+            assert line_id not in out, f"line {line_id} drawn twice"
+            out[line_id] = {
+                "strip": np.array(strip),
+                "label": label,
+                "entity": entity,
+                "colour": colours[k],
+                "radius": radii[k] if len(radii) > 1 else radii[0],
+            }
+    return out
+
+
+def packed_rgb(colour: tuple[int, int, int]) -> int:
+    """Rerun's packed RGBA (0xRRGGBBAA, opaque) of an RGB triple."""
+    r, g, b = colour
+    return (r << 24) | (g << 16) | (b << 8) | 0xFF
+
+
+def expected_entity_and_label(line) -> tuple[str, str]:
+    """Where a :class:`MapLine` belongs, by its own flags (the rule of docs/rerun.md)."""
+    kind = "landmark" if line.in_graph else "line-only"
+    if line.quality == "weak":
+        entity = viz.LINES_WEAK
+    else:
+        entity = viz.LINES_ESTIMATE if line.in_graph else viz.LINES_LINE_ONLY
+    return entity, f"{line.id} {line.quality} {kind}"
+
+
+def observation_of(track, frame: int, row: int):
+    """Index of the observation of ``track`` made by file row ``row`` of ``frame``, or None."""
+    hits = [k for k in range(len(track)) if track.frames[k] == frame and track.rows[k] == row]
+    assert len(hits) <= 1
+    return hits[0] if hits else None
+
+
+def row_classes(builder, frame) -> list[str]:
+    """The image class each segment of ``frame`` must be drawn in, from the builder's states."""
+    classes = []
+    for track_id, row in zip(frame.track_ids.tolist(), frame.row_indices().tolist(), strict=True):
+        track = builder.tracks.get(int(track_id)) if track_id >= 0 else None
+        obs = observation_of(track, frame.frame, row) if track is not None else None
+        state = track.states[obs].value if obs is not None else "none"
+        classes.append(
+            {
+                "active": viz.SEGMENTS_INLIERS,
+                "removed": viz.SEGMENTS_OUTLIERS,
+                "rejected": viz.SEGMENTS_OUTLIERS,
+                "duplicate": viz.SEGMENTS_DUPLICATES,
+            }.get(state, viz.SEGMENTS_UNUSED)
+        )
+    return classes
 
 
 def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
@@ -96,7 +164,36 @@ def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def noisy_log():
-    return simulate("room", frames=FRAMES, seed=4, config=ObservationConfig(outlier_rate=0.08))
+    # Seed and outlier rate chosen so that the run has every observation state on the frame
+    # timeline (a removed and a duplicate observation; checked by the partition test) and a
+    # final map with good landmarks, good and weak line-only lines (checked where used).
+    return simulate("room", frames=FRAMES, seed=7, config=ObservationConfig(outlier_rate=0.12))
+
+
+@pytest.fixture(scope="module")
+def refined(noisy_log):
+    """The pipeline's iSAM2 map of the noisy log (independent of the recording code)."""
+    return refine_frames(noisy_log.header, noisy_log.frames, RefineConfig(mode=Mode.ISAM2))
+
+
+@pytest.fixture(scope="module")
+def independent_run(noisy_log):
+    """A second iSAM2 run: per step the camera centres and the image class of every segment."""
+    builder = GraphBuilder(noisy_log.header)
+    runner = IsamRunner(builder)
+    positions, classes = {}, {}
+    for frame in noisy_log.frames:
+        runner.step(frame)
+        positions[frame.frame] = np.array(
+            [np.asarray(runner.estimate.atPose3(pose_key(f)).translation()) for f in builder.frames]
+        )
+        classes[frame.frame] = row_classes(builder, frame)
+    runner.finish()
+    positions[FRAMES] = np.array(
+        [np.asarray(runner.estimate.atPose3(pose_key(f)).translation()) for f in builder.frames]
+    )
+    classes[FRAMES] = row_classes(builder, noisy_log.frames[-1])
+    return positions, classes
 
 
 @pytest.fixture(scope="module")
@@ -133,9 +230,12 @@ def test_replay_holds_every_entity_and_frame(isam_replay, noisy_log):
         viz.IMAGE,
         viz.SEGMENTS_INLIERS,
         viz.SEGMENTS_OUTLIERS,
+        viz.SEGMENTS_DUPLICATES,
         viz.SEGMENTS_UNUSED,
         viz.REPROJECTIONS,
         viz.LINES_ESTIMATE,
+        viz.LINES_LINE_ONLY,
+        viz.LINES_WEAK,
         viz.LINES_GROUNDTRUTH,
         *(f"plots/{n}" for n in viz.PLOT_NAMES),
     }
@@ -146,27 +246,17 @@ def test_replay_holds_every_entity_and_frame(isam_replay, noisy_log):
     assert rec.blueprints, "the default blueprint was not saved"
 
 
-def test_trajectory_grows_and_equals_an_independent_isam_run(isam_replay, noisy_log):
+def test_trajectory_grows_and_equals_an_independent_isam_run(isam_replay, independent_run):
     result, rec, _ = isam_replay
     strips = rec.series(viz.TRAJECTORY_ESTIMATE, "LineStrips3D:strips", "frame")
-    builder = GraphBuilder(noisy_log.header)
-    runner = IsamRunner(builder)
-    for frame in noisy_log.frames:
-        runner.step(frame)
-        expected = np.array(
-            [np.asarray(runner.estimate.atPose3(pose_key(f)).translation()) for f in builder.frames]
-        )
-        logged = np.array(strips[frame.frame][0])
-        if frame.frame == 0:  # one pose: drawn as a degenerate strip
+    positions, _ = independent_run
+    for frame, expected in positions.items():
+        logged = np.array(strips[frame][0])
+        if frame == 0:  # one pose: drawn as a degenerate strip
             logged = logged[:1]
         assert logged.shape == expected.shape
         np.testing.assert_allclose(logged, expected, atol=F32_TOL * 10, rtol=F32_TOL)
-    runner.finish()
-    final = np.array(strips[FRAMES][0])
-    expected = np.array(
-        [np.asarray(runner.estimate.atPose3(pose_key(f)).translation()) for f in builder.frames]
-    )
-    np.testing.assert_allclose(final, expected, atol=F32_TOL * 10, rtol=F32_TOL)
+    assert sorted(positions) == list(range(FRAMES + 1))  # every step, and after finish()
 
 
 def test_odometry_trajectory_is_dead_reckoning(isam_replay, noisy_log):
@@ -188,58 +278,58 @@ def test_odometry_trajectory_is_dead_reckoning(isam_replay, noisy_log):
     np.testing.assert_allclose(gt, true, atol=1e-4)
 
 
-def test_final_line_endpoints_equal_the_pipeline_map(isam_replay, noisy_log):
+def test_final_line_endpoints_equal_the_pipeline_map(isam_replay, refined):
+    """The replay's last step (after finish()) holds the pipeline's map: every line, landmarks
+    and line-only estimates, with its extent, in the entity and with the label of its flags."""
     result, rec, _ = isam_replay
-    refined = refine_frames(noisy_log.header, noisy_log.frames, RefineConfig(mode=Mode.ISAM2))
-    logged = labelled_strips(rec, viz.LINES_ESTIMATE, "frame", FRAMES)
-    map_lines = {line.id: line.endpoints_world for line in refined.line_map.lines}
+    logged = drawn_lines(rec, "frame", FRAMES)
+    map_lines = {line.id: line for line in refined.line_map.lines}
     assert set(logged) == set(map_lines)
-    assert len(logged) >= 10
-    for line_id, strip in logged.items():
-        np.testing.assert_allclose(strip, map_lines[line_id], atol=1e-4, err_msg=str(line_id))
+    kinds = {(line.quality, line.in_graph) for line in map_lines.values()}
+    # the fixture's map has every kind the viewer distinguishes but weak landmarks (see
+    # test_record_refinement_shows_the_quality_flag for those)
+    assert {("good", True), ("good", False), ("weak", False)} <= kinds
+    assert sum(line.in_graph for line in map_lines.values()) >= 10
+    for line_id, drawn in logged.items():
+        line = map_lines[line_id]
+        np.testing.assert_allclose(drawn["strip"], line.endpoints_world, atol=1e-4,
+                                   err_msg=str(line_id))
+        assert (drawn["entity"], drawn["label"]) == expected_entity_and_label(line)
 
 
 def test_logged_lines_lie_on_the_true_lines(isam_replay, noisy_log):
-    """Against the truth: endpoints close to the true (infinite) lines; colours by error."""
+    """Against the truth: the good landmarks' endpoints close to the true (infinite) lines;
+    colours by error; weak lines, whatever their error, violet."""
     _, rec, _ = isam_replay
     logged = labelled_strips(rec, viz.LINES_ESTIMATE, "frame", FRAMES)
-    distances = []
-    for line_id, strip in logged.items():
+    assert len(logged) >= 10
+
+    def worst_distance(line_id: int, strip: np.ndarray) -> float:
         p, q = noisy_log.groundtruth.lines[line_id]
         d = (q - p) / np.linalg.norm(q - p)
-        for x in strip:
-            distances.append(np.linalg.norm(np.cross(x - p, d)))
+        return max(float(np.linalg.norm(np.cross(x - p, d))) for x in strip)
+
+    distances = [worst_distance(j, strip) for j, strip in logged.items()]
     assert np.median(distances) < 0.15  # 16 noisy frames, σ = 1 px: a few cm typical
     # Colours by error: the line farthest from its truth is the reddest (least green).
     colours = rec.series(viz.LINES_ESTIMATE, "LineStrips3D:colors", "frame")[FRAMES]
     assert len(colours) == len(logged)
     green = np.array([(c >> 16) & 0xFF for c in colours])  # packed RGBA: 0xRRGGBBAA
-    ids = list(logged)
-    worst = [
-        max(
-            np.linalg.norm(
-                np.cross(
-                    x - noisy_log.groundtruth.lines[j][0],
-                    (noisy_log.groundtruth.lines[j][1] - noisy_log.groundtruth.lines[j][0])
-                    / np.linalg.norm(
-                        noisy_log.groundtruth.lines[j][1] - noisy_log.groundtruth.lines[j][0]
-                    ),
-                )
-            )
-            for x in logged[j]
-        )
-        for j in ids
-    ]
-    assert green[int(np.argmax(worst))] <= green[int(np.argmin(worst))]
+    assert green[int(np.argmax(distances))] <= green[int(np.argmin(distances))]
+    weak = rec.series(viz.LINES_WEAK, "LineStrips3D:colors", "frame")[FRAMES]
+    assert weak and set(weak) == {packed_rgb(viz.COLOUR_WEAK)}
 
 
-def test_landmark_count_plot_equals_logged_lines(isam_replay):
+def test_landmark_count_plot_equals_logged_lines(isam_replay, refined):
     _, rec, _ = isam_replay
     counts = rec.series("plots/landmarks", "Scalars:scalars", "frame")
-    labels = rec.series(viz.LINES_ESTIMATE, "LineStrips3D:labels", "frame")
+    weak_counts = rec.series("plots/weak_lines", "Scalars:scalars", "frame")
     for frame, value in counts.items():
-        assert value[0] == len(labels.get(frame, [])), frame
-    assert counts[FRAMES][0] > 0
+        lines = drawn_lines(rec, "frame", frame)
+        assert value[0] == sum(d["label"].endswith(" landmark") for d in lines.values()), frame
+        assert weak_counts[frame][0] == sum(d["entity"] == viz.LINES_WEAK for d in lines.values())
+    assert counts[FRAMES][0] == sum(line.in_graph for line in refined.line_map.lines) > 0
+    assert weak_counts[FRAMES][0] == refined.stats.weak_lines > 0
     outliers = [
         v[0] for _, v in sorted(rec.series("plots/outliers", "Scalars:scalars", "frame").items())
     ]
@@ -252,92 +342,123 @@ def test_landmark_count_plot_equals_logged_lines(isam_replay):
     assert styles == [viz.PLOT_NAMES["ate_m"][0]]
 
 
-def test_final_rmse_and_ate_equal_the_pipeline(isam_replay, noisy_log):
+def test_final_rmse_and_ate_equal_the_pipeline(isam_replay, noisy_log, refined):
     from linebackend.evaluation import evaluate_map
 
     _, rec, _ = isam_replay
-    refined = refine_frames(noisy_log.header, noisy_log.frames, RefineConfig(mode=Mode.ISAM2))
     rmse = rec.series("plots/reprojection_rmse_px", "Scalars:scalars", "frame")[FRAMES][0]
     assert rmse == pytest.approx(refined.stats.reprojection_rmse_px, rel=1e-9)
     ate = rec.series("plots/ate_m", "Scalars:scalars", "frame")[FRAMES][0]
-    assert ate == pytest.approx(
-        evaluate_map(refined.line_map, noisy_log.groundtruth).ate_rmse_m, rel=1e-6
-    )
+    report = evaluate_map(refined.line_map, noisy_log.groundtruth)
+    assert ate == pytest.approx(report.ate_rmse_m, rel=1e-6)
+    # the line metrics are over every line of the map, line-only estimates included
+    angle = rec.series("plots/line_angle_deg", "Scalars:scalars", "frame")[FRAMES][0]
+    assert angle == pytest.approx(report.line_angle_deg_median, rel=1e-6)
 
 
-def test_image_segments_partition_each_frame_by_observation_state(isam_replay, noisy_log):
-    """Every segment of a frame is drawn exactly once; at the end the classes are the states."""
-    result, rec, _ = isam_replay
-    series = {
-        entity: rec.series(entity, "LineStrips2D:strips", "frame")
-        for entity in (viz.SEGMENTS_INLIERS, viz.SEGMENTS_OUTLIERS, viz.SEGMENTS_UNUSED)
-    }
-    outliers_seen = 0
-    for frame in noisy_log.frames:
+def test_image_segments_partition_each_frame_by_observation_state(
+    isam_replay, noisy_log, independent_run
+):
+    """Every segment of a frame is drawn exactly once, in the class of its observation's state
+    in an independent run at that step (active: inliers; removed, rejected: outliers;
+    duplicate: duplicates; pending, unassociated, skipped: unused); after finish() (time
+    FRAMES) the last frame's segments by their final states."""
+    _, rec, _ = isam_replay
+    _, classes = independent_run
+    entities = (viz.SEGMENTS_INLIERS, viz.SEGMENTS_OUTLIERS, viz.SEGMENTS_DUPLICATES,
+                viz.SEGMENTS_UNUSED)
+    series = {entity: rec.series(entity, "LineStrips2D:strips", "frame") for entity in entities}
+    seen = defaultdict(int)
+    steps = [(frame.frame, frame) for frame in noisy_log.frames] + [(FRAMES, noisy_log.frames[-1])]
+    for time, frame in steps:
         shifted = frame.segments_px + viz.PIXEL_CENTRE_OFFSET_PX
-        matched = set()
+        drawn_in: dict[int, str] = {}
         for entity, rows in series.items():
-            for strip in rows.get(frame.frame, []):
+            for strip in rows.get(time, []):
                 gap = np.abs(shifted - np.array(strip).reshape(-1)).max(axis=1)
+                # segments are unique within a frame here, so the closest row is the one drawn
                 row = int(np.argmin(gap))
-                assert gap[row] < 1e-3 and row not in matched, (frame.frame, entity)
-                matched.add(row)
-                outliers_seen += entity == viz.SEGMENTS_OUTLIERS
-        assert len(matched) == len(frame.segments_px), frame.frame
-    assert outliers_seen > 0
-    # After finish() (time FRAMES) the last frame's classes equal the builder's final states.
-    last = noisy_log.frames[-1]
-    expected = {viz.SEGMENTS_INLIERS: 0, viz.SEGMENTS_OUTLIERS: 0, viz.SEGMENTS_UNUSED: 0}
-    for track_id in last.track_ids.tolist():
-        track = result.builder.tracks.get(track_id)
-        obs = [i for i, f in enumerate(track.frames) if f == last.frame] if track else []
-        state = track.states[obs[-1]].value if obs else "none"
-        if state == "active":
-            expected[viz.SEGMENTS_INLIERS] += 1
-        elif state in ("removed", "rejected"):
-            expected[viz.SEGMENTS_OUTLIERS] += 1
-        else:
-            expected[viz.SEGMENTS_UNUSED] += 1
-    for entity, count in expected.items():
-        assert len(series[entity].get(FRAMES, [])) == count, entity
+                assert gap[row] < 1e-3 and row not in drawn_in, (time, entity)
+                drawn_in[row] = entity
+        assert len(drawn_in) == len(frame.segments_px), time
+        expected = classes[time]
+        assert [drawn_in[row] for row in range(len(expected))] == expected, time
+        for entity in expected:
+            seen[entity] += 1
+    # every class occurred in this log (else the test would not check it)
+    assert all(seen[entity] > 0 for entity in entities), dict(seen)
 
 
-def test_reprojections_are_feet_on_the_projected_estimate(isam_replay, noisy_log):
+def project_line_by_hand(K, pose: gtsam.Pose3, d, m) -> np.ndarray:
+    """Image line (a, b, c), a² + b² = 1, through the projections of two points of (d, m)."""
+    p0 = np.cross(d, m)
+    points = np.array([p0, p0 + d])
+    rotation, t = pose.rotation().matrix(), np.asarray(pose.translation())
+    cam = (points - t) @ rotation
+    pix = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    line = np.cross(np.append(pix[0], 1.0), np.append(pix[1], 1.0))
+    return line / np.linalg.norm(line[:2])
+
+
+def test_reprojections_are_feet_on_the_projected_estimate(isam_replay, noisy_log, refined):
+    """After finish(): one reprojection per segment of the last frame whose track is a map line
+    (landmark or line-only), the feet of its endpoints on the map line projected by hand with
+    the map's pose; labelled and coloured by the line's quality flag."""
     result, rec, _ = isam_replay
     last = noisy_log.frames[-1]
     repro = rec.series(viz.REPROJECTIONS, "LineStrips2D:strips", "frame")[FRAMES]
-    ids = rec.series(viz.REPROJECTIONS, "LineStrips2D:labels", "frame")[FRAMES]
-    assert len(repro) == len(ids) > 0
+    labels = rec.series(viz.REPROJECTIONS, "LineStrips2D:labels", "frame")[FRAMES]
+    colours = rec.series(viz.REPROJECTIONS, "LineStrips2D:colors", "frame")[FRAMES]
+    assert len(repro) == len(labels) == len(colours) > 0
     K = noisy_log.header.camera.K
-    estimate = result.runner.estimate
-    pose = estimate.atPose3(pose_key(last.frame))
-    lines = {j: k for k, j in enumerate(result.snapshot.landmarks.line_ids.tolist())}
-    checked = 0
-    for strip, label in zip(repro, ids, strict=True):
-        j = int(label)
-        if j not in lines:
-            continue
-        d = result.snapshot.landmarks.directions[lines[j]]
-        m = result.snapshot.landmarks.moments[lines[j]]
-        # Independent projection: two points of the line, pinhole by hand.
-        p0 = np.cross(d, m)
-        points = np.array([p0, p0 + d])
-        rotation, t = pose.rotation().matrix(), np.asarray(pose.translation())
-        cam = (points - t) @ rotation
-        pix = cam[:, :2] / cam[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-        direction = (pix[1] - pix[0]) / np.linalg.norm(pix[1] - pix[0])
-        for x in np.array(strip) - viz.PIXEL_CENTRE_OFFSET_PX:
-            offset = x - pix[0]
-            assert abs(offset[0] * direction[1] - offset[1] * direction[0]) < 1e-2
-        checked += 1
-    assert checked > 0
+    pose = refined.line_map.pose_by_frame()[last.frame]
+    map_lines = refined.line_map.line_by_id()
+    # expected: the segments of the last frame observed by a map line's track
+    expected = defaultdict(list)
+    for track_id, row, segment in zip(
+        last.track_ids.tolist(), last.row_indices().tolist(), last.segments_px, strict=True
+    ):
+        track = result.builder.tracks.get(track_id)
+        if track_id in map_lines and observation_of(track, last.frame, row) is not None:
+            expected[track_id].append(segment)
+    assert sum(len(v) for v in expected.values()) == len(repro)
+    weak_seen = 0
+    for strip, label, colour in zip(repro, labels, colours, strict=True):
+        j = int(label.split()[0])
+        line = map_lines[j]
+        assert label == expected_entity_and_label(line)[1]
+        want = viz.COLOUR_WEAK if line.quality == "weak" else viz.COLOUR_REPROJECTION
+        assert colour == packed_rgb(want), label
+        weak_seen += line.quality == "weak"
+        image_line = project_line_by_hand(K, pose, line.direction, line.moment)
+        feet = np.array(strip, dtype=float) - viz.PIXEL_CENTRE_OFFSET_PX
+        for x in feet:  # on the projected line
+            assert abs(image_line @ np.append(x, 1.0)) < 1e-2, label
+        # ... at the feet of the endpoints of one of the track's segments in this frame
+        gaps = []
+        for segment in expected[j]:
+            ends = np.asarray(segment, dtype=float).reshape(2, 2)
+            hand = ends - np.outer(ends @ image_line[:2] + image_line[2], image_line[:2])
+            gaps.append(np.abs(hand - feet).max())
+        assert min(gaps) < 1e-2, label
+    assert weak_seen > 0
 
 
 # --------------------------------------------------------------------------- conventions
 
 
 def test_conventions_make_image_and_3d_view_agree(noise_free_log, tmp_path):
-    """Project the logged 3-D lines through the logged transform and pinhole, Rerun's way."""
+    """Project the logged 3-D lines through the logged transform and pinhole, Rerun's way.
+
+    For every logged inlier segment (an active observation, so its line is a landmark of the
+    graph) the distance of its endpoints to the projection of the landmark's logged 3-D strip
+    must be the backend's own reprojection residual of that observation at that step (an
+    independent iSAM2 run, projected by hand), to float32 precision; without the +0.5 px shift
+    it is not. The residual itself is a property of the estimate, not of the conventions: the
+    online estimate of a just initialised line can be off by several σ (0.44 px at σ = 0.05 px,
+    frame 4 here; the strict gate runs on the converged estimate), so it is not bounded here
+    beyond its median. Line-only estimates have no inlier segments and are not involved.
+    """
     path = tmp_path / "nf.rrd"
     with viz.RerunRecorder(path) as recorder:
         viz.replay_isam(
@@ -364,19 +485,26 @@ def test_conventions_make_image_and_3d_view_agree(noise_free_log, tmp_path):
     translations = rec.series(viz.CAMERA, "Transform3D:translation", "frame")
     quaternions = rec.series(viz.CAMERA, "Transform3D:quaternion", "frame")
     inliers = rec.series(viz.SEGMENTS_INLIERS, "LineStrips2D:strips", "frame")
-    residuals, residuals_unshifted = [], []
+    # the independent run: the estimate after each step
+    builder = GraphBuilder(noise_free_log.header)
+    runner = IsamRunner(builder)
+    residuals, residuals_unshifted, backend = [], [], []
     for frame in noise_free_log.frames:
+        runner.step(frame)
         f = frame.frame
         rotation = quat_xyzw_to_matrix(quaternions[f][0])
         t = np.array(translations[f][0])
+        lines = {j: d for j, d in drawn_lines(rec, "frame", f).items()
+                 if d["label"].endswith(" landmark")}
+        pose = runner.estimate.atPose3(pose_key(f))
         for strip in inliers.get(f, []):
             strip = np.array(strip)
             raw = strip.reshape(-1) - 0.5
             row = int(np.argmin(np.abs(frame.segments_px - raw).sum(axis=1)))
+            track_id = int(frame.track_ids[row])
             # the logged estimated 3-D segment of this observation's landmark
-            segment_world = labelled_strips(rec, viz.LINES_ESTIMATE, "frame", f)[
-                int(frame.track_ids[row])
-            ]
+            segment_world = lines[track_id]["strip"]
+            assert np.linalg.norm(segment_world[1] - segment_world[0]) > 1e-3, track_id
             cam_points = (segment_world - t) @ rotation  # camera <- world (parent from child)
             pix = cam_points[:, :2] / cam_points[:, 2:] @ np.diag(np.diag(projection)[:2])
             for principal, out in (
@@ -387,11 +515,21 @@ def test_conventions_make_image_and_3d_view_agree(noise_free_log, tmp_path):
                 line = np.cross(np.append(ends[0], 1), np.append(ends[1], 1))
                 line /= np.linalg.norm(line[:2])
                 out.extend(abs(line @ np.append(x, 1)) for x in strip)
+            # the backend's residual of the same observation (log pixels, no shift)
+            d, m = line_from_orthonormal(runner.estimate.atRot3(line_u_key(track_id)),
+                                         runner.estimate.atRot2(line_w_key(track_id)))
+            image_line = project_line_by_hand(noise_free_log.header.camera.K, pose, d, m)
+            backend.extend(abs(image_line @ np.append(x, 1)) for x in frame.segments_px[row]
+                           .reshape(2, 2))
     assert len(residuals) > 40
-    # σ = 0.05 px segments: the 3-D view's projection of the logged estimate meets the logged
-    # 2-D segments to the reprojection residual, far below the 0.5 px shift of the conventions.
-    assert np.median(residuals) < 0.1 and np.max(residuals) < 0.3
+    residuals, backend = np.array(residuals), np.array(backend)
+    # float32 positions in the file: agreement to a few thousandths of a pixel
+    np.testing.assert_allclose(residuals, backend, atol=5e-3)
+    # σ = 0.05 px segments: the median residual is far below the 0.5 px shift of the
+    # conventions, and without the shift the two views disagree by it.
+    assert np.median(residuals) < 0.1
     assert np.median(residuals_unshifted) > 3 * np.median(residuals)
+    assert np.median(np.abs(np.array(residuals_unshifted) - backend)) > 0.1
 
 
 # --------------------------------------------------------------------------- batch
@@ -416,7 +554,7 @@ def test_batch_logs_every_iteration_with_decreasing_cost(noisy_log, tmp_path):
         initial.insert(builder.add_frame(frame).values)
     assert values[0] == pytest.approx(active_graph(builder).error(initial), rel=1e-9)
     assert values[-1] == pytest.approx(active_graph(result.builder).error(result.values), rel=1e-9)
-    lines = labelled_strips(rec, viz.LINES_ESTIMATE, "iteration", max(costs))
+    lines = {j: d["strip"] for j, d in drawn_lines(rec, "iteration", max(costs)).items()}
     final = {
         j: e
         for j, e in zip(
@@ -433,23 +571,65 @@ def test_batch_logs_every_iteration_with_decreasing_cost(noisy_log, tmp_path):
 # --------------------------------------------------------------------------- refine hook
 
 
-def test_record_refinement_logs_the_map_endpoints(noisy_log, tmp_path):
-    refined = refine_frames(noisy_log.header, noisy_log.frames, RefineConfig(mode=Mode.ISAM2))
+def test_record_refinement_logs_the_map_endpoints(noisy_log, refined, tmp_path):
     path = tmp_path / "refine.rrd"
     saved = viz.record_refinement(
         refined, path, groundtruth=noisy_log.groundtruth, header=noisy_log.header
     )
     assert saved == path and path.exists()
     rec = Recording(path)
-    logged = labelled_strips(rec, viz.LINES_ESTIMATE, "iteration", 0)
+    logged = drawn_lines(rec, "iteration", 0)
     expected = {line.id: line.endpoints_world for line in refined.line_map.lines}
     assert set(logged) == set(expected)
-    for j, strip in logged.items():
-        np.testing.assert_allclose(strip, expected[j], atol=1e-4)
+    for j, drawn in logged.items():
+        np.testing.assert_allclose(drawn["strip"], expected[j], atol=1e-4)
     strip = np.array(rec.series(viz.TRAJECTORY_ESTIMATE, "LineStrips3D:strips", "iteration")[0][0])
     poses = np.array([np.asarray(p.world_T_camera.translation()) for p in refined.line_map.poses])
     np.testing.assert_allclose(strip, poses, atol=1e-4)
     assert viz.record_refinement(refined, None, spawn=False) is None
+
+
+def test_record_refinement_shows_the_quality_flag(refined, tmp_path):
+    """Read back: each map line in the entity of its flags (good landmarks, good line-only,
+    weak), labelled ``"<id> <good|weak> <landmark|line-only>"``, weak ones violet and thin,
+    line-only ones thinner than landmarks; the flags as the map file has them (read back from
+    JSON), including a weak landmark, which this log's map lacks (made by hand)."""
+    import dataclasses
+
+    from linebackend.map_io import LineMap, read_map, write_map
+
+    lines = list(refined.line_map.lines)
+    landmark = next(k for k, line in enumerate(lines) if line.in_graph)
+    lines[landmark] = dataclasses.replace(lines[landmark], quality="weak")
+    map_path = tmp_path / "map.json"
+    write_map(map_path, LineMap(refined.line_map.poses, tuple(lines), refined.line_map.stats))
+    line_map = read_map(map_path)
+    path = viz.record_refinement(line_map, tmp_path / "flags.rrd")
+    logged = drawn_lines(Recording(path), "iteration", 0)
+    by_id = line_map.line_by_id()
+    assert set(logged) == set(by_id)
+    seen = defaultdict(int)
+    for j, drawn in logged.items():
+        line = by_id[j]
+        entity, label = expected_entity_and_label(line)
+        assert (drawn["entity"], drawn["label"]) == (entity, label)
+        seen[(line.quality, line.in_graph)] += 1
+        if line.quality == "weak":
+            assert drawn["colour"] == packed_rgb(viz.COLOUR_WEAK), label
+        else:
+            assert drawn["colour"] != packed_rgb(viz.COLOUR_WEAK), label
+    assert set(seen) == {("good", True), ("good", False), ("weak", True), ("weak", False)}
+    # widths (Rerun stores ui points as negative radii): landmarks widest
+    width = {d["entity"]: abs(d["radius"]) for d in logged.values()}
+    assert width[viz.LINES_ESTIMATE] > width[viz.LINES_LINE_ONLY] > 0
+    assert width[viz.LINES_ESTIMATE] > width[viz.LINES_WEAK] > 0
+    rec = Recording(path)
+    assert rec.series("plots/weak_lines", "Scalars:scalars", "iteration")[0][0] == sum(
+        line.quality == "weak" for line in line_map.lines
+    )
+    assert rec.series("plots/landmarks", "Scalars:scalars", "iteration")[0][0] == sum(
+        line.in_graph for line in line_map.lines
+    )
 
 
 def test_spawn_without_display_saves_and_says_so(noisy_log, tmp_path, monkeypatch, capsys):
@@ -461,7 +641,7 @@ def test_spawn_without_display_saves_and_says_so(noisy_log, tmp_path, monkeypatc
     assert saved is not None and saved.exists() and saved.name == "refine.rrd"
     err = capsys.readouterr().err
     assert "cannot start a viewer" in err and "refine.rrd" in err
-    assert Recording(saved).series(viz.LINES_ESTIMATE, "LineStrips3D:strips", "iteration")
+    assert drawn_lines(Recording(saved), "iteration", 0)
 
 
 def test_add_recording_arguments():
@@ -564,15 +744,20 @@ def test_refine_batch_records_every_lm_iteration(noisy_log, tmp_path):
                             RefineConfig(mode=Mode.BATCH, record_iterations=True))
     assert len(refined.iteration_maps) == refined.stats.lm_iterations + 1 >= 2
     rec = Recording(path)
-    logged = rec.series(viz.LINES_ESTIMATE, "LineStrips3D:labels", "iteration")
+    logged = rec.series(viz.TRAJECTORY_ESTIMATE, "LineStrips3D:strips", "iteration")
     assert sorted(logged) == list(range(len(refined.iteration_maps)))
-    for iteration in (0, len(refined.iteration_maps) // 2):
-        strips = labelled_strips(rec, viz.LINES_ESTIMATE, "iteration", iteration)
-        expected = {line.id: line.endpoints_world
-                    for line in refined.iteration_maps[iteration].lines}
+    # the last iterate's map is replaced by the final map (with the line-only estimates)
+    for iteration in sorted({0, (len(refined.iteration_maps) - 1) // 2}):
+        strips = drawn_lines(rec, "iteration", iteration)
+        expected = {line.id: line for line in refined.iteration_maps[iteration].lines}
         assert set(strips) == set(expected)
-        for j, strip in strips.items():
-            np.testing.assert_allclose(strip, expected[j], atol=1e-4)
-    final = labelled_strips(rec, viz.LINES_ESTIMATE, "iteration", max(logged))
+        for j, drawn in strips.items():
+            np.testing.assert_allclose(drawn["strip"], expected[j].endpoints_world, atol=1e-4)
+            assert (drawn["entity"], drawn["label"]) == expected_entity_and_label(expected[j])
+    final = drawn_lines(rec, "iteration", max(logged))
+    assert set(final) == {line.id for line in refined.line_map.lines}
     for line in refined.line_map.lines:
-        np.testing.assert_allclose(final[line.id], line.endpoints_world, atol=1e-4)
+        np.testing.assert_allclose(final[line.id]["strip"], line.endpoints_world, atol=1e-4)
+        assert (final[line.id]["entity"], final[line.id]["label"]) == expected_entity_and_label(
+            line
+        )

@@ -110,10 +110,12 @@ def run(args: argparse.Namespace) -> int:
             )
             steps = f"{len(result.iterations_logged)} iteration steps"
     snapshot = result.snapshot
+    lines = snapshot.landmarks
     where = f"saved {recorder.path}" if recorder.path is not None else "streamed to the viewer"
     print(
-        f"replay ({mode.value}): {len(frames)} frames, {len(snapshot.landmarks.line_ids)} "
-        f"landmarks, reprojection RMSE {snapshot.reprojection_rmse_px:.3f} px, {steps}; {where}"
+        f"replay ({mode.value}): {len(frames)} frames, {int(lines.in_graph.sum())} landmarks, "
+        f"{int((~lines.in_graph).sum())} line-only lines, {int(lines.weak.sum())} weak, "
+        f"reprojection RMSE {snapshot.reprojection_rmse_px:.3f} px, {steps}; {where}"
     )
     if skipped.total if hasattr(skipped, "total") else False:
         print(f"skipped segments: {skipped}")
