@@ -76,6 +76,7 @@ from linebackend.geometry import orthonormal_from_plucker, plucker_from_orthonor
 from linebackend.triangulation import (
     LineUncertainty,
     TriangulationConfig,
+    consensus_inliers,
     TriangulationStatus,
     line_reprojection_errors,
     line_uncertainty,
@@ -363,14 +364,8 @@ class GraphBuilder:
         )
         pose_sigmas = _sigmas(header.pose_sigma, config.default_pose_sigma)
         self.pose_prior_noise = gtsam.noiseModel.Diagonal.Sigmas(pose_sigmas)
-        guess_model = getattr(header, "pose_guess", None) or header.extra.get("pose_guess")
-        try:
-            self.pose_guess_model = PoseGuessModel(guess_model or "dead_reckoning")
-        except ValueError:
-            raise ValueError(
-                f"pose_guess must be 'dead_reckoning' or 'independent', got {guess_model!r}"
-            ) from None
-        step_sigma = getattr(header, "pose_step_sigma", None) or header.extra.get("pose_step_sigma")
+        self.pose_guess_model = PoseGuessModel(header.pose_guess_kind)
+        step_sigma = header.pose_step_sigma
         self.pose_step_noise = gtsam.noiseModel.Diagonal.Sigmas(
             _sigmas(step_sigma, config.default_pose_step_sigma)
         )
@@ -533,7 +528,11 @@ class GraphBuilder:
                 pose_key(previous), key, gtsam.Pose3(), self.pose_prior_noise))
         else:
             guess = dead_reckoned = gtsam.Pose3()
-        if previous is None:
+        if previous is None and (frame.world_T_camera is not None
+                                 and self.pose_guess_model is PoseGuessModel.INDEPENDENT):
+            # independent guesses: no frame is exact, the priors fix the gauge
+            add(FactorKind.POSE_PRIOR, gtsam.PriorFactorPose3(key, guess, self.pose_prior_noise))
+        elif previous is None:
             add(FactorKind.GAUGE, gtsam.PriorFactorPose3(key, guess, self.gauge_noise))
         return records, guess, dead_reckoned
 
@@ -747,6 +746,40 @@ class GraphBuilder:
         fits = errors <= self._triangulation.max_reprojection_px
         return [k for k in range(n) if fits[k]], [k for k in range(n) if not fits[k]]
 
+    def _triangulate(
+        self, track: Track, estimate, current, gates: TriangulationConfig, precheck: bool = True,
+    ):
+        """Triangulate a track on all its views (solve subsampled, gates on all information).
+
+        When the views are inconsistent (many wrong associations), once more on the views of
+        the best two-view hypothesis (:func:`~linebackend.triangulation.consensus_inliers`).
+        """
+        n = len(track)
+        solve = self._solve_views(track, track.candidate)
+        R_all, t_all, s_all = self.views(track, range(n), estimate, current)  # noqa: N806
+        result = triangulate_line(
+            self.K, R_all[solve], t_all[solve], s_all[solve], gates,
+            information_views=(R_all, t_all, s_all), precheck=precheck,
+        )
+        if result.status is TriangulationStatus.LARGE_ERROR:
+            frames = np.asarray(track.frames)
+            inliers = consensus_inliers(self.K, R_all, t_all, s_all, gates, frames)
+            if inliers is not None:
+                keep = np.flatnonzero(inliers)
+                # one observation per frame for the solve, evenly subsampled
+                _, first = np.unique(frames[keep], return_index=True)
+                keep = keep[np.sort(first)]
+                if len(keep) > self.config.max_triangulation_views:
+                    keep = keep[np.unique(np.linspace(
+                        0, len(keep) - 1, self.config.max_triangulation_views).round().astype(int))]
+                again = triangulate_line(
+                    self.K, R_all[keep], t_all[keep], s_all[keep], gates,
+                    information_views=(R_all, t_all, s_all), precheck=precheck,
+                )
+                if again.ok or again.status is not TriangulationStatus.LARGE_ERROR:
+                    result = again
+        return result
+
     def _try_initialise(
         self,
         track: Track,
@@ -759,12 +792,7 @@ class GraphBuilder:
         n = len(track)
         self.tracks.attempted(track, n)
         gates = self._triangulation if gates is None else gates
-        solve = self._solve_views(track, track.candidate)
-        R_all, t_all, s_all = self.views(track, range(n), estimate, current)  # noqa: N806
-        result = triangulate_line(
-            self.K, R_all[solve], t_all[solve], s_all[solve], gates,
-            information_views=(R_all, t_all, s_all),
-        )
+        result = self._triangulate(track, estimate, current, gates)
         if not result.ok:
             self.tracks.attempt_failed(track, current_frame, _STATUS_REASON[result.status],
                                        (result.direction, result.moment))
@@ -960,10 +988,8 @@ class GraphBuilder:
                 self.tracks.attempt_failed(track, -1, TrackReason.TOO_FEW_VIEWS, None)
                 continue
             n = len(track)
-            solve = self._solve_views(track, track.candidate)
             R_all, t_all, s_all = self.views(track, range(n), estimate)  # noqa: N806
-            result = triangulate_line(self.K, R_all[solve], t_all[solve], s_all[solve], gates,
-                                      information_views=(R_all, t_all, s_all), precheck=False)
+            result = self._triangulate(track, estimate, None, gates, precheck=False)
             if not result.ok:
                 self.tracks.attempt_failed(track, -1, _STATUS_REASON[result.status],
                                            (result.direction, result.moment))

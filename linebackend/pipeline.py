@@ -153,12 +153,13 @@ def _mode(value: Mode | str) -> Mode:
         raise InputError(f"unknown mode {value!r} (isam2, batch, odometry)") from None
 
 
-def _extents(builder: GraphBuilder, entries, estimate: gtsam.Values) -> list[np.ndarray]:
+def map_line_extents(builder: GraphBuilder, entries, estimate: gtsam.Values) -> list:
     """Extents of the map lines from the views that determine them (:mod:`linebackend.extent`).
 
     ``entries`` are ``(track, LineEstimate)``; one vectorised pass over all their views. An end
     no view places (every ray grazes the line) falls back to the other end, and a line with
-    neither to its point closest to its cameras' centroid (a zero-length extent).
+    neither to its point closest to its cameras' centroid (a zero-length extent). ``None``
+    for a weak line whose views disagree along it (:data:`WEAK_LINE_MAX_SPAN_RATIO`): not mapped.
     """
     if not entries:
         return []
@@ -291,7 +292,7 @@ def _line_map(
             entries.append((builder.tracks[j], line, True))
     for j, line in sorted((line_only or {}).items()):
         entries.append((builder.tracks[j], line, False))
-    extents = _extents(builder, [(track, line) for track, line, _ in entries], estimate)
+    extents = map_line_extents(builder, [(track, line) for track, line, _ in entries], estimate)
     lines = []
     removed: list[list[int]] = []
     for (track, line, in_graph), extent in zip(entries, extents, strict=True):

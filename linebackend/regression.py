@@ -265,6 +265,7 @@ _LOG_METRICS = (
     "max_extent_excess_m",
     "wrong_associations_out",
     "correct_observations_removed",
+    "mapped_not_estimable_flagged_weak",
 )
 
 
@@ -320,6 +321,7 @@ def run_case(case: RegressionCase, rrd_dir: Path | None = None) -> CaseResult:
                            for p, q in log.groundtruth.lines.values()],
             "estimated_lines": [[list(map(float, x)) for x in line.endpoints_world]
                                 for line in result.line_map.lines],
+            "estimated_line_quality": [line.quality for line in result.line_map.lines],
             "true_xy": [list(map(float, pose.translation()[:2]))
                         for _, pose in sorted(log.groundtruth.poses.items())],
             "estimated_xy": [list(map(float, p.world_T_camera.translation()[:2]))

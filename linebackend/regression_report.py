@@ -91,8 +91,12 @@ def _plot_top_down(plt, result: CaseResult, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(5, 5))
     for p, q in result.series.get("true_lines", []):
         ax.plot([p[0], q[0]], [p[1], q[1]], color="0.75", lw=1.5)
-    for p, q in result.series.get("estimated_lines", []):
-        ax.plot([p[0], q[0]], [p[1], q[1]], color="tab:red", lw=0.8)
+    lines = result.series.get("estimated_lines", [])
+    quality = result.series.get("estimated_line_quality") or ["good"] * len(lines)
+    for (p, q), flag in zip(lines, quality, strict=True):  # weak lines: thin and dotted
+        weak = flag == "weak"
+        ax.plot([p[0], q[0]], [p[1], q[1]], color="tab:orange" if weak else "tab:red",
+                lw=0.5 if weak else 0.8, ls=":" if weak else "-")
     for key, style, width, label in (("estimated_xy", "b-", 2.5, "estimated trajectory"),
                                      ("true_xy", "k--", 1.0, "true trajectory")):
         xy = result.series.get(key) or []
@@ -100,7 +104,8 @@ def _plot_top_down(plt, result: CaseResult, path: Path) -> None:
             ax.plot([x for x, _ in xy], [y for _, y in xy], style, lw=width, alpha=0.8,
                     label=label)
     ax.plot([], [], color="0.75", label="true lines")
-    ax.plot([], [], color="tab:red", label="estimated lines")
+    ax.plot([], [], color="tab:red", label="estimated lines (good)")
+    ax.plot([], [], color="tab:orange", ls=":", label="estimated lines (weak)")
     ax.set_aspect("equal")
     ax.set_title(result.case.name, fontsize=9)
     ax.legend(fontsize=7, loc="best")
@@ -117,6 +122,7 @@ _COVERAGE_COLUMNS = (
     ("estimable lines mapped", "estimable_coverage", True),
     ("observed lines mapped", "lines_estimated_fraction", True),
     ("mapped, not estimable", "mapped_not_estimable", False),
+    ("of them flagged weak", "mapped_not_estimable_flagged_weak", False),
     ("angle median, estimable [°]", "line_angle_deg_median_estimable", False),
     ("wrong associations out", "wrong_associations_out", True),
     ("correct observations removed", "correct_observations_removed", True),

@@ -588,3 +588,59 @@ def line_uncertainty(
         distance_m=abs(w1 / w2),
         information_condition=condition,
     )
+
+
+def consensus_inliers(
+    K: np.ndarray,  # noqa: N803
+    world_R_camera: np.ndarray,
+    world_t_camera: np.ndarray,
+    segments_px: np.ndarray,
+    config: TriangulationConfig = TriangulationConfig(),  # noqa: B008 - frozen dataclass
+    frames: np.ndarray | None = None,
+    max_hypotheses: int = 66,
+) -> np.ndarray | None:
+    """Views consistent with the best two-view line hypothesis (a deterministic RANSAC).
+
+    For tracks with many wrong associations, where the greedy rejection of the worst view in
+    :func:`triangulate_line` starts from a least-squares line pulled off by them. Each
+    hypothesis is the line of two back-projection planes at least ``min_plane_angle_deg``
+    apart (pairs of up to 12 evenly spread views); its support counts the distinct ``frames``
+    (fragments of one detection count once) whose worst endpoint distance is within
+    ``max_reprojection_px``. Returns the inlier mask of the best-supported hypothesis (at least
+    ``min_views`` frames), or ``None``.
+    """
+    rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
+    centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
+    segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
+    n = len(segments)
+    if n < 2:
+        return None
+    frames = np.arange(n) if frames is None else np.asarray(frames)
+    planes = backprojection_planes(K, rotations, centres, segments)
+    if not np.all(np.isfinite(planes)):
+        return None
+    centre = centres.mean(axis=0)
+    scale = max(float(np.max(np.linalg.norm(centres - centre, axis=1))), 1e-3)
+    picks = np.unique(np.linspace(0, n - 1, min(n, 12)).round().astype(int))
+    min_cos = math.cos(math.radians(max(config.min_plane_angle_deg, 0.1)))
+    best, best_support = None, 0
+    tried = 0
+    for a_index, i in enumerate(picks):
+        for j in picks[a_index + 1:]:
+            if tried >= max_hypotheses:
+                break
+            if frames[i] == frames[j] or abs(float(planes[i, :3] @ planes[j, :3])) > min_cos:
+                continue
+            tried += 1
+            d, m = _conditioned_line(planes[[i, j]], centre, scale)
+            if not np.all(np.isfinite(d)):
+                continue
+            errors = np.max(np.abs(reprojection_errors_px(K, rotations, centres, segments, d, m)),
+                            axis=1)
+            inliers = errors <= config.max_reprojection_px
+            support = len(set(frames[inliers].tolist()))
+            if support > best_support:
+                best, best_support = inliers, support
+    if best is None or best_support < config.min_views:
+        return None
+    return best

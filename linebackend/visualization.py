@@ -78,7 +78,7 @@ from linebackend.graph import (
 )
 from linebackend.isam import IsamConfig, IsamRunner, UpdateStats
 from linebackend.map_io import LineMap
-from linebackend.pipeline import _extents as pipeline_extents
+from linebackend.pipeline import map_line_extents as pipeline_extents
 from linebackend.types import UNASSOCIATED_TRACK_ID, Frame, GroundTruth, SegmentLogHeader
 
 #: Shift from the log's pixel convention (origin at the centre of the top-left pixel) to

@@ -3,6 +3,7 @@
 Baselines: tests/baselines/acceptance.json, regenerated only with LINEBACKEND_UPDATE_BASELINES=1.
 """
 
+import dataclasses
 import json
 import math
 import os
@@ -14,7 +15,7 @@ import numpy as np
 import pytest
 
 from linebackend.datasets.synthetic import DEFAULT_ODOMETRY_SIGMA, ObservationConfig, simulate
-from linebackend.evaluation import evaluate_map
+from linebackend.evaluation import evaluate, evaluate_map
 from linebackend.graph import GraphBuilder, line_from_orthonormal, orthonormal_from_line
 from linebackend.isam import BackendWarning, IsamRunner
 from linebackend.pipeline import Mode, refine_log
@@ -65,24 +66,31 @@ def test_noise_free_segments_converge_to_the_truth():
 def test_wrong_associations_better_than_odometry_and_close_to_clean(scene):
     frames = 60
     log = simulate(scene, frames=frames, seed=0, config=ObservationConfig(outlier_rate=0.05))
+    # accuracy over the lines the data determines (estimable), mapped by each run
+    with_log = (log.header, log.frames)
     odo = evaluate_map(refine_log(log.header, log.frames, mode="odometry").line_map,
-                       log.groundtruth)
-    noisy = evaluate_map(refine_log(log.header, log.frames).line_map, log.groundtruth)
-    _, _, clean = _run(scene, frames, 0.0)
+                       log.groundtruth, with_log)
+    noisy = evaluate_map(refine_log(log.header, log.frames).line_map, log.groundtruth, with_log)
+    clean_log, clean_result, _ = _run(scene, frames, 0.0)
+    clean = evaluate_map(clean_result.line_map, clean_log.groundtruth,
+                         (clean_log.header, clean_log.frames))
     assert noisy.ate_rmse_m < odo.ate_rmse_m
-    assert noisy.line_dist_m_median < odo.line_dist_m_median
+    assert noisy.line_dist_m_median_estimable < odo.line_dist_m_median_estimable
     assert noisy.ate_rmse_m <= 1.3 * clean.ate_rmse_m
-    assert noisy.line_angle_deg_median < 1.3 * clean.line_angle_deg_median + 0.2
+    assert (noisy.line_angle_deg_median_estimable
+            < 1.3 * clean.line_angle_deg_median_estimable + 0.2)
+    assert noisy.wrong_associations_out >= 0.98
+    assert noisy.correct_observations_removed <= 0.01
     metrics = {
         "ate_rmse_m": noisy.ate_rmse_m,
         "ate_rmse_m_clean": clean.ate_rmse_m,
         "ate_rmse_m_odometry": odo.ate_rmse_m,
-        "line_angle_deg_median": noisy.line_angle_deg_median,
-        "line_dist_m_median": noisy.line_dist_m_median,
-        "lines_estimated": noisy.lines_estimated,
+        "line_angle_deg_median": noisy.line_angle_deg_median_estimable,
+        "line_dist_m_median": noisy.line_dist_m_median_estimable,
+        "lines_estimated": noisy.estimable_mapped,
     }
     baselines = json.loads(BASELINES.read_text()) if BASELINES.exists() else {}
-    key = f"{scene}_outliers5_isam2"
+    key = f"{scene}_outliers5_isam2_estimable"
     if UPDATE or key not in baselines:
         baselines[key] = metrics
         BASELINES.write_text(json.dumps(baselines, indent=1, sort_keys=True) + "\n")
@@ -360,3 +368,33 @@ def test_a_track_that_ends_is_tried_at_once_and_its_line_joins_the_online_map():
     assert ended  # landmarks made from tracks that had ended
     for track in ended:
         assert frames.index(track.initialised_at_frame) == frames.index(track.frames[-1]) + k
+
+
+@pytest.mark.slow
+def test_pose_guesses_without_odometry_are_relative_constraints():
+    # Dead-reckoned guesses (no odometry in the log): fed as relative constraints between
+    # consecutive guesses (and weak anchors), the trajectory is far better than the guesses and
+    # close to the same log with odometry; fed as independent absolute priors (the old model,
+    # now for pose_guess = "independent") it is not.
+    from linebackend.datasets.synthetic import PoseGuesses
+
+    cfg = ObservationConfig(outlier_rate=0.05)
+    with_odometry = simulate("room", frames=150, seed=4, config=cfg)
+    guesses_only = simulate("room", frames=150, seed=4, config=cfg,
+                            pose_guesses=PoseGuesses.DEAD_RECKONING)
+    assert all(f.previous_T_current is None for f in guesses_only.frames)
+    assert guesses_only.header.pose_guess == "dead_reckoning"
+    guess_ate = evaluate(
+        {f.frame: f.world_T_camera for f in guesses_only.frames}, {}, guesses_only.groundtruth
+    ).ate_rmse_m
+    ate_odometry = evaluate_map(refine_log(with_odometry.header, with_odometry.frames).line_map,
+                                with_odometry.groundtruth).ate_rmse_m
+    ate_relative = evaluate_map(refine_log(guesses_only.header, guesses_only.frames).line_map,
+                                guesses_only.groundtruth).ate_rmse_m
+    assert guess_ate > 0.05  # the guesses drift
+    assert ate_relative <= 0.3 * guess_ate
+    assert ate_relative <= 1.3 * ate_odometry
+    independent = dataclasses.replace(guesses_only.header, pose_guess="independent")
+    ate_absolute = evaluate_map(refine_log(independent, guesses_only.frames).line_map,
+                                guesses_only.groundtruth).ate_rmse_m
+    assert ate_absolute > 1.5 * ate_relative
