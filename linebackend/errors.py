@@ -9,3 +9,7 @@ class LineBackendError(Exception):
 
 class InputError(LineBackendError, ValueError):
     """Malformed input; the message names the place (file name and line number)."""
+
+
+class InputWarning(UserWarning):
+    """Input that is skipped and counted (e.g. segments far outside the image)."""

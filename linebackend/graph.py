@@ -63,12 +63,14 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
 
+from linebackend.errors import InputWarning
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.factors.line_prior import line_prior_factor
 from linebackend.factors.line_reprojection import LineReprojectionBatch
@@ -562,6 +564,12 @@ class GraphBuilder:
                 continue
             segment = np.asarray(segment, dtype=float)
             if not self._inside_image(segment):
+                if not self.segments_outside_image:
+                    warnings.warn(
+                        f"frame {f}, row {index}: a segment lies more than "
+                        f"{self.config.max_outside_px:g} px outside the image (or is not finite); "
+                        "such segments are skipped and counted (stats segments_outside_image)",
+                        InputWarning, stacklevel=2)
                 self.segments_outside_image += 1
                 continue
             row = index if rows is None else int(rows[index])
@@ -996,7 +1004,7 @@ class GraphBuilder:
                 continue
             inliers, _ = self._assign_observations(track, result.direction, result.moment,
                                                    estimate, None)
-            if len(inliers) < self._triangulation.min_views:
+            if len({track.frames[k] for k in inliers}) < self._triangulation.min_views:
                 self.tracks.attempt_failed(track, -1, TrackReason.INCONSISTENT, None)
                 continue
             R, t, segments = R_all[inliers], t_all[inliers], s_all[inliers]  # noqa: N806

@@ -101,3 +101,28 @@ def test_duplicate_segments_of_one_id_keep_the_one_that_fits():
               for k in range(len(builder.tracks[j]))
               if (builder.tracks[j].frames[k], builder.tracks[j].rows[k]) in wrong]
     assert states and sum(s is ObservationState.DUPLICATE for s in states) >= 0.9 * len(states)
+
+
+def test_segments_far_outside_the_image_are_a_counted_skip_with_one_warning():
+    import warnings
+
+    from linebackend.errors import InputWarning
+    from linebackend.pipeline import refine_frames
+
+    log = simulate("room", frames=8, seed=3, config=ObservationConfig())
+    frames = list(log.frames)
+    rows = {}
+    for k in (2, 5):
+        segments = frames[k].segments_px.copy()
+        rows[k] = int(np.flatnonzero(frames[k].track_ids >= 0)[0])
+        segments[rows[k]] = [1e300, 3.0, 1e300, 40.0]
+        frames[k] = dataclasses.replace(frames[k], segments_px=segments)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = refine_frames(log.header, frames)
+    assert not [w for w in caught if issubclass(w.category, RuntimeWarning)]
+    ours = [w for w in caught if issubclass(w.category, InputWarning)]
+    assert len(ours) == 1 and f"frame 2, row {rows[2]}" in str(ours[0].message)
+    assert result.stats.segments_outside_image == 2
+    for line in result.line_map.lines:
+        assert np.all(np.isfinite(line.endpoints_world))
