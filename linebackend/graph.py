@@ -82,6 +82,7 @@ from linebackend.triangulation import (
     TriangulationStatus,
     line_reprojection_errors,
     line_uncertainty,
+    refine_line,
     reprojection_errors_px,
     triangulate_line,
     uncertainty_status,
@@ -207,6 +208,9 @@ class GraphConfig:
     #: views determine it too weakly to map (reason ``uncertain``), and an information over
     #: :attr:`TriangulationConfig.degenerate_factor` times the gates is ``degenerate``.
     line_only_gate_factor: float = 2.5
+    #: ... and the median χ² of its observations' endpoint distances (at the gate σ) at most
+    #: this (the median of χ² with 2 degrees of freedom is 1.39).
+    line_only_max_median_chi2: float = 4.0
 
 
 @dataclass(eq=False)
@@ -1008,8 +1012,18 @@ class GraphBuilder:
                 self.tracks.attempt_failed(track, -1, TrackReason.INCONSISTENT, None)
                 continue
             R, t, segments = R_all[inliers], t_all[inliers], s_all[inliers]  # noqa: N806
-            u = line_uncertainty(self.K, R, t, segments, result.direction, result.moment,
-                                 self._triangulation.pixel_sigma)
+            d, m = refine_line(self.K, R, t, segments, result.direction, result.moment,
+                               max(self._triangulation.refine_iterations, 1))
+            # The fit must be as good as the pixel σ says: a wrong line in a nearly degenerate
+            # plane of views "fits" within max_reprojection_px while its linearised σ looks
+            # small (measured, warehouse: 0.7° claimed, 82° off, 187 views).
+            e = reprojection_errors_px(self.K, R, t, segments, d, m)
+            if np.median(np.einsum("ni,ni->n", e, e)) > (
+                    self.config.line_only_max_median_chi2 * self.gate_sigma**2):
+                self.tracks.attempt_failed(track, -1, TrackReason.INCONSISTENT, None)
+                continue
+            result = dataclasses.replace(result, direction=d, moment=m)
+            u = line_uncertainty(self.K, R, t, segments, d, m, self._triangulation.pixel_sigma)
             status = uncertainty_status(u, gates)
             if status is not TriangulationStatus.OK:
                 self.tracks.attempt_failed(track, -1, _STATUS_REASON[status], None)

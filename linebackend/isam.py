@@ -244,6 +244,12 @@ class IsamRunner:
         self._readmit_queued()
         self._pending_removals = []  # the rebuilds hold exactly the active factors
         self.estimate = self.isam.calculateEstimate()
+        if self.config.outlier_gate and self.online_outlier_chi2 > self.config.outlier_chi2:
+            # Forgive what the online gate removed on a not yet converged estimate (e.g. the
+            # observations of a revisit before its loop closure): back in, if not gross now;
+            # the robust kernel bounds their pull, the strict gate decides after convergence.
+            self._readmit_fitting(self.online_outlier_chi2)
+            self._readmit_queued()
         for round_index in range(self.config.final_gate_rounds + 1):
             self._converge()
             if round_index == self.config.final_gate_rounds:
@@ -469,7 +475,12 @@ class IsamRunner:
         if readmit:
             self._readmit_fitting()
 
-    def _readmit_fitting(self) -> None:
+    def _readmit_fitting(self, threshold: float | None = None) -> None:
+        """Queue the excluded observations of landmarks whose χ² is below ``threshold``.
+
+        Default ``readmit_chi2``.
+        """
+        threshold = self.config.readmit_chi2 if threshold is None else threshold
         builder = self.builder
         pairs = [(j, o) for j, o in builder.excluded_observations()
                  if self.estimate.exists(line_u_key(j))]
@@ -477,7 +488,7 @@ class IsamRunner:
             return
         chi2 = builder.whitened_chi2(pairs, self.estimate)
         for (line_id, obs), value in zip(pairs, chi2, strict=True):
-            if value < self.config.readmit_chi2:
+            if value < threshold:
                 builder.queue_readmission(line_id, obs)
                 self.readmitted += 1
 
