@@ -184,13 +184,14 @@ def _plot_knob(plt, summary: SweepSummary, knob: str, metrics: Sequence[str], pa
         ax.axis("off")
     handles, labels = axes.flat[0].get_legend_handles_labels()
     seeds = {s["n"] for points in summary.against(knob, metrics[0]).values() for _, s in points}
-    fig.suptitle(f"against {knob}: median over seeds, band 10–90 % "
-                 f"({min(seeds)}–{max(seeds)} seeds per point)" if seeds else knob, fontsize=10)
+    count = (f"{min(seeds)}" if len(seeds) == 1 else f"{min(seeds)}–{max(seeds)}") if seeds else "0"
+    fig.suptitle(f"against {knob}: median over seeds, band 10–90 % ({count} seeds per point)",
+                 fontsize=10)
     fig.tight_layout()
     if spare:  # the legend in the first empty panel, else below the panels
         spare[0].legend(handles, labels, loc="center", fontsize=8, frameon=False)
     else:
-        fig.legend(handles, labels, loc="upper center", ncol=min(len(labels), 3), fontsize=8,
+        fig.legend(handles, labels, loc="upper center", ncol=min(len(labels), 4), fontsize=8,
                    frameon=False, bbox_to_anchor=(0.5, 0.0))
     temporary = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(temporary, dpi=110, bbox_inches="tight")

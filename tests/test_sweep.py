@@ -333,3 +333,46 @@ def test_sweep_on_a_local_dask_cluster_matches_the_local_executor(tmp_path):
     assert {r["executor"] for r in read_rows(dask)} == {"dask"}
     assert comparable(read_rows(local)) == comparable(read_rows(dask))
     assert len(comparable(read_rows(local))) == 4
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["SIGINT to the group", "SIGKILL to the client alone"])
+def test_interrupted_dask_sweep_leaves_no_process_and_resumes(tmp_path, how):
+    """On a LocalCluster: Ctrl-C (the whole group), or kill -9 of the client alone (its Dask
+    workers and the case processes must end by themselves); the re-run completes the sweep."""
+    pytest.importorskip("distributed")
+    import psutil
+
+    out = tmp_path / "r.jsonl"
+    process = subprocess.Popen([sys.executable, "-m", "linebackend", *TINY_SWEEP, "--out",
+                                str(out), "--executor", "dask", "--scheduler", "local:2"],
+                               cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                               start_new_session=True)
+    deadline = time.monotonic() + 300
+    try:
+        while len(read_rows(out)) < 2:
+            assert process.poll() is None, "the sweep ended before it was interrupted"
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        family = psutil.Process(process.pid).children(recursive=True)
+        assert len(family) >= 2  # the Dask workers (and the cases they run)
+        if how.startswith("SIGINT"):
+            os.killpg(process.pid, signal.SIGINT)
+            assert process.wait(timeout=60) == 130
+        else:
+            os.kill(process.pid, signal.SIGKILL)
+            process.wait(timeout=60)
+        gone, alive = psutil.wait_procs(family, timeout=30)
+        assert not alive, [p.cmdline() for p in alive]
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    first = read_rows(out)
+    kept = out.read_bytes()
+    again = run_cli([*TINY_SWEEP, "--out", str(out)])
+    assert again.returncode == 0, again.stderr
+    assert f"6 cases: {len(first)} already in" in again.stdout
+    assert out.read_bytes().startswith(kept)
+    rows = read_rows(out)
+    assert len(rows) == 6 and len({r["key"] for r in rows}) == 6

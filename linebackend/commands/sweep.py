@@ -22,11 +22,12 @@ def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "sweep", help="run a grid of synthetic cases x seeds into a results file",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Run every combination of the knob values for every seed (simulate, refine, "
-                    "evaluate: the metrics of `linebackend regress`), each case in a process of "
-                    "its own, locally or on a Dask cluster. One JSON row per case is appended "
-                    "to the results file as the case finishes (fsynced); running the same sweep "
-                    "again skips the cases already there, so an interrupted sweep resumes.",
+        description="Run every combination of the knob values for every seed (simulate, "
+                    "refine, evaluate:\nthe metrics of `linebackend regress`), each case in a "
+                    "process of its own, locally or on\na Dask cluster. One JSON row per case is "
+                    "appended to the results file as the case\nfinishes (fsynced); running the "
+                    "same sweep again skips the cases already there, so an\ninterrupted sweep "
+                    "resumes.",
         epilog="knobs: scene, trajectory, frames, pixel_sigma, outlier_rate, mode (isam2, batch), "
                "observations (analytic, render),\n  noise_free, scene_size, and ObservationConfig "
                "fields: miss_rate, fragment_rate, false_positives_per_frame,\n  "
