@@ -47,13 +47,17 @@ def test_a_landmark_that_loses_support_goes_back_to_pending_and_is_mapped_again(
     victim = None
     for frame in log.frames:
         runner.step(frame)
-        if victim is None and frame.frame >= 12 and builder.landmarks():
-            # the landmark with the most observations still to come
-            victim = builder.landmarks()[0]
+        later = [f for f in log.frames if f.frame > frame.frame]
+        ahead = {j: sum(int(np.any(f.track_ids == j)) for f in later)
+                 for j in builder.landmarks() if np.any(frame.track_ids == j)}
+        if victim is None and ahead and max(ahead.values()) >= 4:
+            # a landmark seen now with the most observations still to come
+            victim = max(ahead, key=ahead.get)
             runner._demote(victim, TrackReason.LOST_SUPPORT)
             runner._flush_removals()
             assert not runner.estimate.exists(line_u_key(victim))  # iSAM2 removed U, W
             assert builder.tracks[victim].state is TrackState.PENDING
+    assert victim is not None
     runner.finish()
     track = builder.tracks[victim]
     states = [t.state for t in track.history]
