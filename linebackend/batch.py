@@ -93,7 +93,7 @@ def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None):
 def _gate(
     builder: GraphBuilder, estimate: gtsam.Values, config: BatchConfig
 ) -> tuple[int, int, int]:
-    """The strict χ² gate with readmission (the iSAM2 runner's rules, through the builder)."""
+    """Apply the strict χ² gate with readmission (the iSAM2 runner's rules, via the builder)."""
     removed = readmitted = demoted = 0
     candidates = builder.active_line_observations()
     if candidates:

@@ -75,18 +75,6 @@ from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.factors.line_prior import line_prior_factor
 from linebackend.factors.line_reprojection import LineReprojectionBatch
 from linebackend.geometry import orthonormal_from_plucker, plucker_from_orthonormal
-from linebackend.triangulation import (
-    LineUncertainty,
-    TriangulationConfig,
-    consensus_inliers,
-    TriangulationStatus,
-    line_reprojection_errors,
-    line_uncertainty,
-    refine_line,
-    reprojection_errors_px,
-    triangulate_line,
-    uncertainty_status,
-)
 from linebackend.tracks import (
     EXCLUDED_STATES,
     ObservationState,
@@ -94,6 +82,18 @@ from linebackend.tracks import (
     TrackBook,
     TrackReason,
     TrackState,
+)
+from linebackend.triangulation import (
+    LineUncertainty,
+    TriangulationConfig,
+    TriangulationStatus,
+    consensus_inliers,
+    line_reprojection_errors,
+    line_uncertainty,
+    refine_line,
+    reprojection_errors_px,
+    triangulate_line,
+    uncertainty_status,
 )
 from linebackend.types import UNASSOCIATED_TRACK_ID, Frame, SegmentLogHeader
 
@@ -278,7 +278,7 @@ def _sigmas(value: Iterable[float] | None, default: tuple[float, ...]) -> np.nda
 
 
 class PoseGuessModel(enum.Enum):
-    """How a frame's pose guess (without odometry) relates to its neighbours (header ``pose_guess``)."""
+    """How a pose guess without odometry relates to its neighbours (header ``pose_guess``)."""
 
     DEAD_RECKONING = "dead_reckoning"  # accurate relative to the previous guess, drifts
     INDEPENDENT = "independent"  # each guess on its own (GPS-like), error not correlated
@@ -495,7 +495,7 @@ class GraphBuilder:
     def _motion_factors(
         self, frame: Frame, estimate: gtsam.Values | None
     ) -> tuple[list[int], gtsam.Pose3, gtsam.Pose3]:
-        """The frame's motion factors, its initial value and its dead-reckoned guess."""
+        """Make the frame's motion factors; return them, its initial value and its guess."""
         records: list[int] = []
         f = int(frame.frame)
         key = pose_key(f)
@@ -918,7 +918,7 @@ class GraphBuilder:
         ]
 
     def remove_observation(self, record_index: int) -> None:
-        """The gate removes an active observation: its factor is deactivated (state REMOVED)."""
+        """Remove an active observation (the gate): its factor is deactivated (state REMOVED)."""
         record = self.records[record_index]
         self.deactivate(record_index)
         self.tracks.set_observation(self.tracks[record.line_id], record.observation,
@@ -946,7 +946,7 @@ class GraphBuilder:
             self.batch.deactivate(record.batch_index)
 
     def demote_landmark(self, line_id: int, frame: int, reason: TrackReason) -> list[int]:
-        """The landmark goes back to pending; returns its records that were active (to remove)."""
+        """Send a landmark back to pending; return its records that were active (to remove)."""
         removed = []
         for index in self._line_records.get(line_id, []):
             if self.records[index].active:
@@ -960,7 +960,7 @@ class GraphBuilder:
     def line_estimate(
         self, line_id: int, estimate: gtsam.Values, pose_values: gtsam.Values | None = None
     ) -> LineEstimate | None:
-        """A landmark's line at ``estimate`` with its uncertainty (poses fixed) and quality.
+        """Return a landmark's line at ``estimate``, its uncertainty (poses fixed) and quality.
 
         Poses from ``pose_values`` when given, else from ``estimate``.
         """

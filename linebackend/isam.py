@@ -47,7 +47,7 @@ from linebackend.errors import LineBackendError
 from linebackend.factors.keys import copy_value, line_u_key, line_w_key, values_subset
 from linebackend.graph import CHI2_2DOF, GraphBuilder
 from linebackend.levenberg_marquardt import LMParams, is_indeterminant, levenberg_marquardt
-from linebackend.tracks import ObservationState, TrackReason, TrackState
+from linebackend.tracks import TrackReason, TrackState
 from linebackend.types import Frame
 
 #: GTSAM's rule (``kBatchThreshold`` in ``ISAM2::recalculate``): when the top of the Bayes tree

@@ -36,6 +36,7 @@ import numpy as np
 
 from linebackend.batch import BatchConfig, active_graph, marginal_covariances, run_batch
 from linebackend.errors import InputError
+from linebackend.extent import ExtentConfig, endpoint_lambdas, line_extents
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.graph import (
     GraphBuilder,
@@ -45,9 +46,8 @@ from linebackend.graph import (
     orthonormal_from_line,
 )
 from linebackend.isam import IsamConfig, IsamRunner
-from linebackend.extent import ExtentConfig, endpoint_lambdas, line_extents
-from linebackend.tracks import TrackReason
 from linebackend.map_io import LineMap, MapLine, MapPose, write_map, write_tum
+from linebackend.tracks import TrackReason
 from linebackend.types import Frame, SegmentLogHeader
 
 ProgressCallback = Callable[[int, int], None]
@@ -262,7 +262,7 @@ def _line_map(
     use_initial_lines: bool,
     line_only: dict[int, LineEstimate] | None = None,
 ) -> LineMap:
-    """The map: poses, the graph's landmarks, and the line-only estimates of the other tracks.
+    """Make the map: poses, the graph's landmarks, the line-only estimates of other tracks.
 
     ``stats["removed_observations"]`` lists, as ``[frame, row]``, the observations of mapped
     lines that their estimate does not use (removed by the gate, rejected, duplicates).

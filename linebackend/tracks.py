@@ -114,11 +114,11 @@ class Track:
         return sum(1 for s in self.states if s is ObservationState.ACTIVE)
 
     def distinct_frames(self) -> int:
-        """Number of distinct frames observing the track."""
+        """Count the distinct frames observing the track."""
         return len(set(self.frames))
 
     def observations_in(self, state: ObservationState) -> list[int]:
-        """Indices of the observations in ``state``."""
+        """Return the indices of the observations in ``state``."""
         return [k for k, s in enumerate(self.states) if s is state]
 
 
@@ -145,7 +145,7 @@ class TrackBook:
         return len(self._tracks)
 
     def get(self, line_id: int) -> Track | None:
-        """The track of ``line_id`` or ``None``."""
+        """Return the track of ``line_id`` or ``None``."""
         return self._tracks.get(line_id)
 
     def values(self):
@@ -161,7 +161,7 @@ class TrackBook:
         return [j for j, t in self._tracks.items() if t.state is TrackState.LANDMARK]
 
     def reasons(self, min_views: int) -> dict[int, str]:
-        """``{id: reason}`` of the tracks with ≥ ``min_views`` observations that are not landmarks."""
+        """Return ``{id: reason}`` of the pending tracks with ≥ ``min_views`` observations."""
         return {
             j: t.reason.value
             for j, t in self._tracks.items()
@@ -170,7 +170,9 @@ class TrackBook:
 
     # -- transitions -----------------------------------------------------------------------------
 
-    def observe(self, line_id: int, frame: int, row: int, segment_px: np.ndarray) -> tuple[Track, int]:
+    def observe(
+        self, line_id: int, frame: int, row: int, segment_px: np.ndarray
+    ) -> tuple[Track, int]:
         """Add one observation; returns the track and the observation's index (state PENDING)."""
         track = self._tracks.get(line_id)
         if track is None:

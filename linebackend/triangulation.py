@@ -439,7 +439,7 @@ def triangulate_line(
     max_rejected = int(math.floor(config.max_rejected_fraction * n))
 
     def information_status(d, m) -> tuple[TriangulationStatus, LineUncertainty]:
-        """The uncertainty gate on the information of *all* views that fit (d, m)."""
+        """Apply the uncertainty gate on the information of *all* views that fit (d, m)."""
         if information_views is None:
             R_all, t_all, s_all = rotations[inliers], centres[inliers], segments[inliers]  # noqa: N806
         else:
@@ -599,7 +599,7 @@ def consensus_inliers(
     frames: np.ndarray | None = None,
     max_hypotheses: int = 66,
 ) -> np.ndarray | None:
-    """Views consistent with the best two-view line hypothesis (a deterministic RANSAC).
+    """Return the views consistent with the best two-view line hypothesis (RANSAC).
 
     For tracks with many wrong associations, where the greedy rejection of the worst view in
     :func:`triangulate_line` starts from a least-squares line pulled off by them. Each

@@ -78,7 +78,7 @@ def test_duplicate_segments_of_one_id_keep_the_one_that_fits():
             pick = rng.choice(len(ids), size=3, replace=False)
             extra_ids = ids[pick]
             extra = segs[np.roll(pick, 1)]  # another line's segment under this id
-            for k, j in enumerate(extra_ids):
+            for k in range(len(extra_ids)):
                 wrong.add((frame.frame, len(ids) + k))
             ids = np.concatenate([ids, extra_ids])
             segs = np.concatenate([segs, extra])
