@@ -129,6 +129,9 @@ class RegressionCase:
     #: further ``ObservationConfig`` fields as ``(name, value)`` pairs, e.g. ``(("miss_rate",
     #: 0.2),)``; applied last (``linebackend sweep`` grids over them)
     observation_overrides: tuple[tuple[str, Any], ...] = ()
+    #: how the log gives its poses: ``odometry`` (with dead-reckoned guesses), or the guesses
+    #: alone, ``dead_reckoning`` or ``independent`` (``simulate(pose_guesses=...)``)
+    pose_guesses: str = "odometry"
 
     def to_json(self) -> dict[str, Any]:
         """Return the case as JSON (observation kind by value; overrides as an object, if any)."""
@@ -137,6 +140,8 @@ class RegressionCase:
         out.pop("observation_overrides")
         if self.observation_overrides:
             out["observation_overrides"] = dict(self.observation_overrides)
+        if self.pose_guesses == "odometry":  # the default: cases keep their former JSON
+            out.pop("pose_guesses")
         return out
 
 
@@ -164,6 +169,9 @@ def _full_suite() -> list[RegressionCase]:
         RegressionCase("room_batch", scene="room", mode="batch"),
         RegressionCase("corridor_batch_outliers5", scene="corridor", mode="batch",
                        outlier_rate=0.05),
+        # pose guesses without odometry (dead reckoning): relative constraints between guesses
+        RegressionCase("room_dead_reckoning", scene="room", frames=60, outlier_rate=0.05,
+                       pose_guesses="dead_reckoning"),
     ]
     cases += _sweep("room", RegressionCase("room"), pixel_sigma=(0.5, 1.0, 2.0))
     cases += _sweep("room", RegressionCase("room"), outlier_rate=(0.0, 0.05, 0.15))
@@ -292,7 +300,8 @@ def run_case(case: RegressionCase, rrd_dir: Path | None = None) -> CaseResult:
     series: dict[str, Any] = {}
     for seed in range(case.seed, case.seed + case.repeats):
         log = simulate(case.scene, case.trajectory, frames=case.frames, seed=seed,
-                       config=config, scene_size=case.scene_size)
+                       config=config, scene_size=case.scene_size,
+                       pose_guesses=case.pose_guesses)
         result = refine_frames(log.header, log.frames, RefineConfig(mode=Mode(case.mode)))
         report_json = evaluate_map(result.line_map, log.groundtruth,
                                    log=(log.header, log.frames)).to_json()

@@ -112,6 +112,7 @@ def test_suites_cover_what_the_full_suite_promises():
     assert any(c.trajectory == "forward" for c in full)
     assert {c.observations for c in full} == set(regression.ObservationKind)
     assert {c.mode for c in full} == {"isam2", "batch"}
+    assert any(c.pose_guesses == "dead_reckoning" for c in full)  # logs without odometry
     assert len({c.name for c in full}) == len(full)
 
 
@@ -158,3 +159,13 @@ def test_metric_without_value_round_trips_and_median_ignores_it(tmp_path):
     assert not any(c.regressed for c in compare([later], stored))
     assert regression._median([math.nan, 2.0, 4.0]) == 3.0
     assert math.isnan(regression._median([math.nan]))
+
+
+def test_a_case_without_odometry_simulates_pose_guesses_only():
+    from linebackend.datasets.synthetic import simulate
+
+    case = regression.RegressionCase("dr", frames=5, pose_guesses="dead_reckoning")
+    assert case.to_json()["pose_guesses"] == "dead_reckoning"
+    assert "pose_guesses" not in regression.RegressionCase("odo").to_json()  # former JSON kept
+    log = simulate(case.scene, frames=case.frames, seed=0, pose_guesses=case.pose_guesses)
+    assert all(f.previous_T_current is None for f in log.frames)
