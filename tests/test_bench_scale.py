@@ -1,0 +1,93 @@
+"""scripts/point_pipeline.py and scripts/bench_scale.py (issue 12: speed at scale)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from linebackend.datasets.observation import ObservationConfig
+from linebackend.datasets.synthetic import simulate
+from linebackend.evaluation import evaluate
+from linebackend.segment_log import write_groundtruth, write_segment_log
+
+SCRIPTS = Path(__file__).resolve().parent.parent / "scripts"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def room_log(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("room")
+    log = simulate("room", frames=20, seed=0, config=ObservationConfig(outlier_rate=0.05))
+    log_path, gt_path = directory / "room.jsonl.gz", directory / "room_gt.json"
+    write_segment_log(log_path, log.header, log.frames)
+    write_groundtruth(gt_path, log.groundtruth)
+    return log, log_path, gt_path
+
+
+def test_point_pipeline_beats_odometry(room_log):
+    log, log_path, gt_path = room_log
+    point_pipeline = _load("point_pipeline")
+    result = point_pipeline.run_point_pipeline(log_path, gt_path)
+    assert result["frames"] == 20 and result["updates"] == 20
+    associated = sum(int(np.count_nonzero(f.track_ids >= 0)) for f in log.frames)
+    assert 0 < result["observations"] <= associated
+    assert result["landmarks"] > 50
+    assert math.isfinite(result["seconds"]) and result["seconds"] > 0
+    poses = result["poses"]
+    assert sorted(poses) == list(range(20))
+    assert all(np.all(np.isfinite(p.matrix())) for p in poses.values())
+    refined = evaluate(poses, {}, log.groundtruth).ate_rmse_m
+    odometry = evaluate(result["odometry_poses"], {}, log.groundtruth).ate_rmse_m
+    assert refined < odometry, (refined, odometry)
+    # seeded: the same run twice gives the same estimate
+    again = point_pipeline.run_point_pipeline(log_path, gt_path)
+    assert all(np.array_equal(again["poses"][f].matrix(), poses[f].matrix()) for f in poses)
+
+
+def test_point_pipeline_script_prints_json(room_log):
+    _, log_path, gt_path = room_log
+    done = subprocess.run([sys.executable, str(SCRIPTS / "point_pipeline.py"), str(log_path),
+                           str(gt_path), "--json"], capture_output=True, text=True, check=True)
+    report = json.loads(done.stdout.strip().splitlines()[-1])
+    assert report["frames"] == 20 and report["peak_rss_mb"] > 10 and report["seconds"] > 0
+
+
+@pytest.mark.slow  # ~25 s: two bench runs of two sizes, each a few processes
+def test_bench_scale_end_to_end(tmp_path):
+    cache, out = tmp_path / "cache", tmp_path / "out"
+    command = [sys.executable, str(SCRIPTS / "bench_scale.py"), "--frames", "30", "15",
+               "--cache", str(cache), "--out", str(out)]
+    done = subprocess.run(command, capture_output=True, text=True, check=True)
+    assert "| frames | observations |" in done.stdout
+    checks = [line for line in done.stdout.splitlines() if line.startswith(("PASS", "FAIL"))]
+    assert len(checks) == 2 and "time/frame at 30 frames" in checks[0]
+    png = out / "bench_scale.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = json.loads((out / "bench_scale.json").read_text())
+    rows = report["rows"]
+    assert [r["frames"] for r in rows] == [15, 30]
+    for row in rows:
+        assert row["observations"] > 0 and row["refine_failures"] == row["point_failures"] == 0
+        assert row["refine_s"] > 0 and row["point_s"] > 0
+        assert row["ratio"] == pytest.approx(row["refine_s"] / row["point_s"])
+        assert row["refine_peak_rss_mb"] > row["base_rss_mb"] > 10
+    assert rows[0]["refine_per_frame_rel"] == 1.0
+    assert "| 15 |" in (out / "bench_scale.md").read_text()
+    assert len(list(cache.glob("*.jsonl.gz"))) == 2
+    # a rerun reuses the cached logs (no "simulated" line)
+    again = subprocess.run(command, capture_output=True, text=True, check=True)
+    assert "simulated" not in again.stdout and "simulated" in done.stdout
