@@ -322,13 +322,6 @@ def visible_projections(
     return np.asarray(line_ids)[indices[long_enough]], projected[long_enough]
 
 
-def _shift_endpoints(segment: np.ndarray, shift_start: float, shift_end: float) -> np.ndarray:
-    start, end = segment[:2], segment[2:]
-    length = float(np.hypot(*(end - start)))
-    direction = (end - start) / length
-    return np.concatenate([start + shift_start * direction, end - shift_end * direction])
-
-
 def _fragments(
     segment: np.ndarray, rng: np.random.Generator, config: ObservationConfig
 ) -> list[np.ndarray]:
@@ -345,16 +338,6 @@ def _fragments(
         for a, b in zip(bounds_lo, bounds_hi, strict=True)
         if b > a
     ]
-
-
-def _perpendicular_noise(segment: np.ndarray, rng: np.random.Generator, sigma: float) -> np.ndarray:
-    offsets = rng.normal(0.0, 1.0, size=2) * sigma
-    if sigma == 0.0:
-        return segment
-    start, end = segment[:2], segment[2:]
-    direction = (end - start) / float(np.hypot(*(end - start)))
-    normal = np.array([-direction[1], direction[0]])
-    return np.concatenate([start + offsets[0] * normal, end + offsets[1] * normal])
 
 
 def _random_segment(
@@ -395,6 +378,60 @@ def associate_ids(
     return track_ids
 
 
+def _clip_row(
+    x1: float, y1: float, x2: float, y2: float, x_max: float, y_max: float
+) -> tuple[float, float, float, float] | None:
+    """:func:`clip_to_image` of one segment in Python floats; ``None`` when nothing is left.
+
+    The same IEEE operations in the same order, and numpy's semantics of ``maximum``,
+    ``minimum`` (the second operand on ties, NaN propagates) and ``clip``, so the result is bit
+    for bit that of ``clip_to_image`` on a one-row array (tested), at a fraction of its cost
+    (the per-row numpy calls were 70 % of the simulator's time).
+    """
+    dx = x2 - x1
+    dy = y2 - y1
+    t0 = 0.0
+    t1 = 1.0
+    for p_k, q_k in ((-dx, x1 - 0.0), (dx, x_max - x1), (-dy, y1 - 0.0), (dy, y_max - y1)):
+        if p_k < 0:
+            t = q_k / p_k
+            if not (t0 > t or t0 != t0):
+                t0 = t
+        elif p_k > 0:
+            t = q_k / p_k
+            if not (t1 < t or t1 != t1):
+                t1 = t
+        elif p_k == 0 and q_k < 0:
+            t1 = -1.0
+    if not t1 >= t0:
+        return None
+    u1, v1, u2, v2 = x1 + t0 * dx, y1 + t0 * dy, x1 + t1 * dx, y1 + t1 * dy
+    # np.clip(value, 0, max): below -> 0, above -> max, else the value itself (-0.0, NaN kept)
+    u1 = 0.0 if u1 < 0.0 else (x_max if u1 > x_max else u1)
+    u2 = 0.0 if u2 < 0.0 else (x_max if u2 > x_max else u2)
+    v1 = 0.0 if v1 < 0.0 else (y_max if v1 > y_max else v1)
+    v2 = 0.0 if v2 < 0.0 else (y_max if v2 > y_max else v2)
+    return u1, v1, u2, v2
+
+
+def _perpendicular_noise_rows(
+    parts: np.ndarray, unit_offsets: np.ndarray, sigma: float
+) -> np.ndarray:
+    """Move each endpoint of ``parts`` ``(n, 4)`` across its segment by ``unit_offsets·sigma``.
+
+    ``unit_offsets`` ``(n, 2)`` are the N(0, 1) draws of each part, start then end.
+    """
+    offsets = unit_offsets * sigma
+    if sigma == 0.0:
+        return parts
+    delta = parts[:, 2:] - parts[:, :2]
+    direction = delta / np.hypot(delta[:, 0], delta[:, 1])[:, None]
+    normal = np.column_stack([-direction[:, 1], direction[:, 0]])
+    return np.concatenate(
+        [parts[:, :2] + offsets[:, :1] * normal, parts[:, 2:] + offsets[:, 1:] * normal], axis=1
+    )
+
+
 def observe_lines(
     visible_ids: np.ndarray,
     visible_px: np.ndarray,
@@ -403,58 +440,82 @@ def observe_lines(
     config: ObservationConfig,
     rng: np.random.Generator,
 ) -> FrameObservations:
-    """Apply the LSD-style model to the clipped projections of the visible lines of one frame."""
+    """Apply the LSD-style model to the clipped projections of the visible lines of one frame.
+
+    The random draws are made line by line in the order of the module docstring (what a line
+    draws depends on what happened to it before: a missed line draws no shifts, a line
+    truncated to nothing no fragmentation), so that loop stays; the geometry between the
+    draws is scalar (:func:`_clip_row`) and the steps after the last draw of a piece (its
+    perpendicular noise, the clip and the minimum length) run vectorised over all pieces at the
+    end. Same draws in the same order, same arithmetic: the output is bit for bit that of the
+    per-line implementation (``tests/test_observation_vectorised.py`` keeps it as reference).
+    """
     stats = ObservationStats(visible=len(visible_ids))
-    pieces: list[np.ndarray] = []
-    sources: list[int] = []
-    for line_id, segment in zip(visible_ids.tolist(), visible_px, strict=True):
+    x_max = float(camera.width - 1)
+    y_max = float(camera.height - 1)
+    shifting = config.extension_px > 0.0 or config.truncation_px > 0.0
+    visible_px = np.asarray(visible_px, dtype=float).reshape(-1, 4)
+    delta = visible_px[:, 2:] - visible_px[:, :2]
+    direction = (delta / np.hypot(delta[:, 0], delta[:, 1])[:, None]).tolist()
+    part_rows: list = []
+    part_sources: list[int] = []
+    unit_offsets: list[np.ndarray] = []
+    for line_id, segment, (ux, uy), (dx, dy) in zip(
+        visible_ids.tolist(), visible_px.tolist(), direction, delta.tolist(), strict=True
+    ):
         if rng.random() < config.miss_rate:
             stats.missed += 1
             continue
         shifts = rng.uniform(-config.extension_px, config.truncation_px, size=2)
-        if config.extension_px > 0.0 or config.truncation_px > 0.0:
-            original = segment
-            segment = _shift_endpoints(segment, shifts[0], shifts[1])
-            if np.dot(segment[2:] - segment[:2], original[2:] - original[:2]) <= 0.0:
+        if shifting:
+            shift_start, shift_end = shifts.tolist()
+            x1, y1, x2, y2 = segment
+            x1, y1 = x1 + shift_start * ux, y1 + shift_start * uy
+            x2, y2 = x2 - shift_end * ux, y2 - shift_end * uy
+            along = np.dot(np.array([x2 - x1, y2 - y1]), np.array([dx, dy]))
+            if along <= 0.0:
                 stats.dropped_short += 1  # truncated to nothing (the endpoints crossed)
                 continue
-            clipped, keep = clip_to_image(segment, camera.width, camera.height)
-            if not keep[0]:
+            clipped = _clip_row(x1, y1, x2, y2, x_max, y_max)
+            if clipped is None:
                 stats.dropped_short += 1
                 continue
-            segment = clipped[0]
+            segment = clipped
         if rng.random() < config.fragment_rate:
-            parts = _fragments(segment, rng, config)
+            parts = _fragments(np.array(segment, dtype=float), rng, config)
             stats.fragmented += 1
         else:
             parts = [segment]
         for part in parts:
-            noisy = _perpendicular_noise(part, rng, config.pixel_sigma)
-            if config.pixel_sigma > 0.0:
-                clipped, keep = clip_to_image(noisy, camera.width, camera.height)
-                if not keep[0]:
-                    stats.dropped_short += 1
-                    continue
-                noisy = clipped[0]
-            if segment_lengths(noisy)[0] < max(config.min_length_px, 1e-9):
-                stats.dropped_short += 1
-                continue
-            pieces.append(noisy)
-            sources.append(line_id)
-    source_ids = np.array(sources, dtype=np.int64)
+            unit_offsets.append(rng.normal(0.0, 1.0, size=2))
+            part_rows.append(part)
+            part_sources.append(line_id)
+    pieces = np.array(part_rows, dtype=np.float64).reshape(-1, 4)
+    noisy = _perpendicular_noise_rows(pieces, np.array(unit_offsets).reshape(-1, 2),
+                                      config.pixel_sigma)
+    keep = np.ones(len(noisy), dtype=bool)
+    if config.pixel_sigma > 0.0:
+        noisy, keep = clip_to_image(noisy, camera.width, camera.height)
+    keep &= segment_lengths(noisy) >= max(config.min_length_px, 1e-9)
+    stats.dropped_short += int(np.count_nonzero(~keep))
+    noisy = noisy[keep]
+    source_ids = np.array(part_sources, dtype=np.int64)[keep]
     track_ids = associate_ids(
         source_ids, np.asarray(visible_ids, dtype=np.int64), all_line_ids, rng, config, stats
     )
     false_positives = int(rng.poisson(config.false_positives_per_frame))
     fp_rows = []
     for _ in range(false_positives):
-        clipped, keep = clip_to_image(
-            _random_segment(rng, camera, config), camera.width, camera.height
-        )
-        if keep[0] and segment_lengths(clipped)[0] >= max(config.min_length_px, 1e-9):
-            fp_rows.append(clipped[0])
+        clipped = _clip_row(*_random_segment(rng, camera, config).tolist(), x_max, y_max)
+        if clipped is not None and (
+            np.hypot(clipped[2] - clipped[0], clipped[3] - clipped[1])
+            >= max(config.min_length_px, 1e-9)
+        ):
+            fp_rows.append(clipped)
     stats.false_positives = len(fp_rows)
-    segments_px = np.array(pieces + fp_rows, dtype=np.float64).reshape(-1, 4)
+    segments_px = np.concatenate(
+        [noisy, np.array(fp_rows, dtype=np.float64).reshape(-1, 4)], axis=0
+    )
     track_ids = np.concatenate(
         [track_ids, np.full(len(fp_rows), UNASSOCIATED_TRACK_ID, dtype=np.int64)]
     )
@@ -462,7 +523,7 @@ def observe_lines(
         [source_ids, np.full(len(fp_rows), UNASSOCIATED_TRACK_ID, dtype=np.int64)]
     )
     order = rng.permutation(len(segments_px))
-    stats.detections = len(pieces)
+    stats.detections = len(noisy)
     return FrameObservations(
         track_ids=track_ids[order],
         segments_px=segments_px[order],
