@@ -272,6 +272,7 @@ def plot(rows: list[dict], path: Path) -> bool:
     ax.axhline(MAX_PER_FRAME_GROWTH * first, color="grey", ls=":", lw=1,
                label=f"{MAX_PER_FRAME_GROWTH}× refine at {frames[0]} frames")
     ax.set_xscale("log")
+    ax.minorticks_off()
     ax.set_xticks(frames, [str(f) for f in frames])
     ax.set_ylim(bottom=0)
     ax.set_xlabel("frames (growing warehouse scene)")

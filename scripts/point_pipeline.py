@@ -6,7 +6,10 @@ The same frames and pose factors as the line backend, but the landmarks are poin
 entirely in C++ (issue 12's reference): one ``gtsam.GenericProjectionFactorCal3_S2`` landmark per
 line track of the log, its measurement the projection of the *true* line's midpoint at the
 *true* pose plus N(0, 1 px²) noise (seeded; an observation whose midpoint is behind the camera
-is skipped), one factor per associated segment (a fragmented detection gives several). A track
+is skipped, and so is one whose midpoint projects outside the image: the midpoint of a line
+seen only in part can be far off the image and near the camera plane, 10⁴-10⁵ px away, and
+such observations made iSAM2's Cholesky throw on the 1000-frame warehouse log at frame 638),
+one factor per associated segment (a fragmented detection gives several). A track
 becomes a landmark once it has been seen in 2 frames, with its earlier observations; its
 initial value is the true midpoint plus N(0, (5 cm)²) per axis, and it gets a weak
 ``PriorFactorPoint3`` there (σ = 1 m per axis): without it two views with almost no parallax
@@ -60,6 +63,9 @@ POINT_PIXEL_SIGMA = 1.0
 INITIAL_POINT_SIGMA_M = 0.05
 #: σ per axis of each landmark's weak prior at its initial value (m), see the module docstring.
 LANDMARK_PRIOR_SIGMA_M = 1.0
+#: An observation whose true midpoint is nearer (camera z, m) is skipped (the simulator's near
+#: plane; "behind the camera" with a margin).
+MIN_DEPTH_M = 0.1
 #: A track becomes a landmark once seen in this many frames.
 FRAMES_TO_INSERT = 2
 
@@ -93,7 +99,8 @@ def run_point_pipeline(log_path, gt_path, seed: int = 1) -> dict:
     pending: dict[int, list[gtsam.NonlinearFactor]] = {}  # track -> factors before insertion
     frames_seen: dict[int, int] = {}
     inserted: set[int] = set()
-    observations = skipped = 0
+    observations = skipped = outside = 0
+    width, height = header.camera.width, header.camera.height
     updates = 0
     previous = None
     for frame in frames:
@@ -111,10 +118,14 @@ def run_point_pipeline(log_path, gt_path, seed: int = 1) -> dict:
             if track_id < 0 or track_id not in midpoints or camera is None:
                 continue
             midpoint = midpoints[track_id]
-            if float(true_pose.transformTo(midpoint)[2]) <= 0.0:
+            if float(true_pose.transformTo(midpoint)[2]) < MIN_DEPTH_M:
                 skipped += 1
                 continue
-            uv = camera.project(midpoint) + rng.normal(0.0, POINT_PIXEL_SIGMA, size=2)
+            uv = camera.project(midpoint)
+            if not (0.0 <= uv[0] <= width - 1 and 0.0 <= uv[1] <= height - 1):
+                outside += 1
+                continue
+            uv = uv + rng.normal(0.0, POINT_PIXEL_SIGMA, size=2)
             factor = gtsam.GenericProjectionFactorCal3_S2(
                 uv, noise, pose_key(f), landmark_key(track_id), calibration)
             observations += 1
@@ -144,6 +155,7 @@ def run_point_pipeline(log_path, gt_path, seed: int = 1) -> dict:
         "updates": updates,
         "observations": observations,
         "skipped_behind_camera": skipped,
+        "skipped_outside_image": outside,
         "landmarks": len(inserted),
         "factors": int(isam.getFactorsUnsafe().size()),
         "poses": poses,
