@@ -55,6 +55,7 @@ import os
 import shutil
 import sys
 import time
+from collections import defaultdict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,7 +66,12 @@ import numpy as np
 
 from linebackend.batch import BatchConfig, active_graph, run_batch
 from linebackend.errors import LineBackendError
-from linebackend.evaluation import evaluate, point_line_distance, umeyama_alignment
+from linebackend.evaluation import (
+    COLLINEAR_RATIO,
+    Alignment,
+    rotation_average_alignment,
+    umeyama_alignment,
+)
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.graph import (
     GOOD,
@@ -75,6 +81,7 @@ from linebackend.graph import (
     LineEstimate,
     ObservationState,
     Track,
+    line_from_orthonormal,
 )
 from linebackend.isam import IsamConfig, IsamRunner, UpdateStats
 from linebackend.map_io import LineMap
@@ -86,6 +93,8 @@ from linebackend.types import UNASSOCIATED_TRACK_ID, Frame, GroundTruth, Segment
 PIXEL_CENTRE_OFFSET_PX = 0.5
 #: Application id of the recordings.
 APPLICATION_ID = "linebackend"
+#: Flush tick (s) of the chunk batcher of a recording saved to a file only.
+FILE_FLUSH_TICK_S = 5.0
 
 FRAME_TIMELINE = "frame"
 ITERATION_TIMELINE = "iteration"
@@ -264,13 +273,28 @@ class MapSnapshot:
     reprojection_rmse_px: float = math.nan
     active_observations: int = 0
     lines_without_extent: int = 0
+    #: ``(k, 3)`` camera centres and ``(k, 3, 3)`` rotations, when given as arrays instead of
+    #: ``world_T_camera`` (the incremental replay: no ``Pose3`` objects per frame)
+    positions: np.ndarray | None = None
+    rotations: np.ndarray | None = None
 
     @property
     def positions_world(self) -> np.ndarray:
         """``(k, 3)`` camera centres."""
+        if self.positions is not None:
+            return self.positions
         if not self.world_T_camera:
             return np.zeros((0, 3))
         return np.array([np.asarray(p.translation(), dtype=float) for p in self.world_T_camera])
+
+    @property
+    def rotations_world(self) -> np.ndarray:
+        """``(k, 3, 3)`` camera rotations ``world_R_camera``."""
+        if self.rotations is not None:
+            return self.rotations
+        if not self.world_T_camera:
+            return np.zeros((0, 3, 3))
+        return np.array([p.rotation().matrix() for p in self.world_T_camera])
 
 
 def map_extents(
@@ -393,41 +417,141 @@ def snapshot_from_map(line_map: LineMap) -> MapSnapshot:
     )
 
 
+def groundtruth_alignment(snapshot: MapSnapshot, groundtruth: GroundTruth) -> tuple[np.ndarray,
+                                                                                   Alignment]:
+    """Return the ATE alignment of :func:`linebackend.evaluation.align_to_groundtruth`, on arrays.
+
+    Returns the indices (into ``snapshot.frames``) of the frames with a true pose and the
+    alignment ``gt_T_est`` (Umeyama on the centres, the chordal rotation mean when the true
+    centres are nearly collinear; identity without common frames): the same rule, without a
+    ``Pose3`` per frame.
+    """
+    frames = snapshot.frames.tolist()
+    matched = np.array([i for i, f in enumerate(frames) if int(f) in groundtruth.poses],
+                       dtype=np.int64)
+    if not len(matched):
+        return matched, Alignment(np.eye(3), np.zeros(3))
+    order = np.argsort(snapshot.frames[matched], kind="stable")
+    matched = matched[order]
+    est = snapshot.positions_world[matched]
+    gt = _groundtruth_positions(groundtruth, snapshot.frames[matched])
+    singular = np.linalg.svd(gt - gt.mean(axis=0), compute_uv=False)
+    if len(matched) >= 3 and singular[1] > COLLINEAR_RATIO * singular[0]:
+        return matched, umeyama_alignment(est, gt)
+    gt_rotations = np.array(
+        [groundtruth.poses[int(f)].rotation().matrix() for f in snapshot.frames[matched]]
+    )
+    return matched, rotation_average_alignment(
+        snapshot.rotations_world[matched], gt_rotations, est, gt
+    )
+
+
+def _groundtruth_positions(groundtruth: GroundTruth, frames: np.ndarray) -> np.ndarray:
+    """``(k, 3)`` true camera centres of ``frames`` (cached on the ground truth object)."""
+    cache = _GT_CACHE.get(id(groundtruth))
+    if cache is None or cache[0] is not groundtruth:
+        positions = {int(f): np.asarray(p.translation(), dtype=float)
+                     for f, p in groundtruth.poses.items()}
+        lines = {int(j): (0.5 * (np.asarray(s[0], float) + np.asarray(s[1], float)),
+                          np.asarray(s[1], float) - np.asarray(s[0], float))
+                 for j, s in groundtruth.lines.items()}
+        cache = _GT_CACHE[id(groundtruth)] = (groundtruth, positions, lines)
+    return np.array([cache[1][int(f)] for f in frames], dtype=float).reshape(-1, 3)
+
+
+def _groundtruth_lines(groundtruth: GroundTruth) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """``{id: (midpoint, q − p)}`` of the true segments (cached with the positions)."""
+    _groundtruth_positions(groundtruth, np.zeros(0, dtype=np.int64))
+    return _GT_CACHE[id(groundtruth)][2]
+
+
+_GT_CACHE: dict[int, tuple[GroundTruth, dict, dict]] = {}
+
+
+def _aligned_line_errors(
+    lm: LandmarkSnapshot, groundtruth: GroundTruth, alignment: Alignment
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per line of ``lm``: angle (deg) and distance (m) of the true midpoint, NaN without truth.
+
+    :func:`linebackend.evaluation.line_errors` vectorised (same formulas: the estimate mapped
+    by ``alignment``, ``atan2(|a × b|, |a · b|)``, ``|x × d̂ − m̂|``).
+    """
+    n = len(lm.line_ids)
+    angles, distances = np.full(n, math.nan), np.full(n, math.nan)
+    truth = _groundtruth_lines(groundtruth)
+    rows = [k for k, j in enumerate(lm.line_ids.tolist()) if int(j) in truth]
+    if not rows:
+        return angles, distances
+    mids = np.array([truth[int(lm.line_ids[k])][0] for k in rows])
+    true_d = np.array([truth[int(lm.line_ids[k])][1] for k in rows])
+    rotation, translation = alignment.rotation, alignment.translation
+    d = lm.directions[rows] @ rotation.T
+    m = lm.moments[rows] @ rotation.T + np.cross(translation, d)
+    a = d / np.linalg.norm(d, axis=1, keepdims=True)
+    b = true_d / np.linalg.norm(true_d, axis=1, keepdims=True)
+    angles[rows] = np.degrees(
+        np.arctan2(np.linalg.norm(np.cross(a, b), axis=1), np.abs(np.einsum("ij,ij->i", a, b)))
+    )
+    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    distances[rows] = np.linalg.norm(np.cross(mids, d / norm) - m / norm, axis=1)
+    return angles, distances
+
+
+def accuracy_metrics(snapshot: MapSnapshot, groundtruth: GroundTruth) -> tuple[float, float,
+                                                                              float]:
+    """ATE RMSE (m), median line angle (deg), median line distance (m) of ``snapshot``.
+
+    The values of :func:`linebackend.evaluation.evaluate` (``ate_rmse_m``,
+    ``line_angle_deg_median``, ``line_dist_m_median``) on the snapshot's poses and lines,
+    computed on arrays in O(frames + lines) numpy (``evaluate`` also makes the RPE, a Python
+    loop over the frames: too slow for every frame of a long replay).
+    """
+    matched, alignment = groundtruth_alignment(snapshot, groundtruth)
+    if len(matched):
+        est = snapshot.positions_world[matched]
+        gt = _groundtruth_positions(groundtruth, snapshot.frames[matched])
+        residual = np.linalg.norm(alignment.apply_point(est) - gt, axis=1)
+        ate = float(np.sqrt(np.mean(residual**2)))
+    else:
+        ate = math.nan
+    angles, distances = _aligned_line_errors(snapshot.landmarks, groundtruth, alignment)
+    angles, distances = angles[np.isfinite(angles)], distances[np.isfinite(distances)]
+    angle = float(np.percentile(angles, 50)) if len(angles) else math.nan
+    distance = float(np.percentile(distances, 50)) if len(distances) else math.nan
+    return ate, angle, distance
+
+
 def line_errors_m(snapshot: MapSnapshot, groundtruth: GroundTruth) -> np.ndarray:
     """Per landmark of ``snapshot``: distance (m) of the true segment's midpoint to the line.
 
-    The estimate is first aligned onto the truth (Umeyama, SE(3), on the matched camera
-    centres), as in :mod:`linebackend.evaluation`; lines without a true counterpart get NaN.
+    The estimate is first aligned onto the truth (:func:`groundtruth_alignment`: the
+    evaluation's ATE alignment, SE(3) Umeyama on the matched camera centres), as in
+    :mod:`linebackend.evaluation`; lines without a true counterpart get NaN.
     """
     lm = snapshot.landmarks
-    out = np.full(len(lm.line_ids), math.nan)
-    matched = [i for i, f in enumerate(snapshot.frames) if int(f) in groundtruth.poses]
-    if not matched or len(lm.line_ids) == 0:
-        return out
-    est = snapshot.positions_world[matched]
-    gt = np.array(
-        [np.asarray(groundtruth.poses[int(snapshot.frames[i])].translation()) for i in matched]
-    )
-    alignment = umeyama_alignment(est, gt)
-    for k, line_id in enumerate(lm.line_ids.tolist()):
-        segment = groundtruth.lines.get(int(line_id))
-        if segment is None:
-            continue
-        d, m = alignment.apply_line(lm.directions[k], lm.moments[k])
-        out[k] = point_line_distance(0.5 * (segment[0] + segment[1]), d, m)
-    return out
+    matched, alignment = groundtruth_alignment(snapshot, groundtruth)
+    if not len(matched) or len(lm.line_ids) == 0:
+        return np.full(len(lm.line_ids), math.nan)
+    return _aligned_line_errors(lm, groundtruth, alignment)[1]
+
+
+def line_colour_values(
+    snapshot: MapSnapshot, colouring: LineColouring, groundtruth: GroundTruth | None
+) -> tuple[np.ndarray, float]:
+    """Return the quantity each landmark's colour shows and its full scale (``ramp_colours``)."""
+    lm = snapshot.landmarks
+    if colouring is LineColouring.ERROR and groundtruth is not None:
+        return line_errors_m(snapshot, groundtruth), ERROR_FULL_SCALE_M
+    if np.any(np.isfinite(lm.position_sigma_m)):
+        return lm.position_sigma_m, UNCERTAINTY_FULL_SCALE_M
+    return lm.tangent_sigma, TANGENT_SIGMA_FULL_SCALE
 
 
 def line_colours(
     snapshot: MapSnapshot, colouring: LineColouring, groundtruth: GroundTruth | None
 ) -> np.ndarray:
     """``(n, 3)`` uint8 colours of the landmarks of ``snapshot``."""
-    lm = snapshot.landmarks
-    if colouring is LineColouring.ERROR and groundtruth is not None:
-        return ramp_colours(line_errors_m(snapshot, groundtruth), ERROR_FULL_SCALE_M)
-    if np.any(np.isfinite(lm.position_sigma_m)):
-        return ramp_colours(lm.position_sigma_m, UNCERTAINTY_FULL_SCALE_M)
-    return ramp_colours(lm.tangent_sigma, TANGENT_SIGMA_FULL_SCALE)
+    return ramp_colours(*line_colour_values(snapshot, colouring, groundtruth))
 
 
 # --------------------------------------------------------------------------- image content
@@ -566,6 +690,212 @@ def frame_image(
     )
 
 
+# --------------------------------------------------------------------------- change logging
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """What counts as a change worth logging again (the recording's visible threshold).
+
+    ``position_m``: a line is logged again when an end of its strip, a trajectory chunk when
+    one of its points, moved by more than this since it was last logged; ``colour_step``: a
+    line is logged again when its colour's quantity (error or σ) moved by more than this
+    fraction of the colour scale. Both 0 (the default, :data:`EXACT`): any change at all.
+    Labels (quality flag, kind), entity changes, new and removed lines are always logged.
+    """
+
+    position_m: float = 0.0
+    colour_step: float = 0.0
+
+    @staticmethod
+    def visible(position_m: float | None = None) -> Thresholds:
+        """Return the replay's visible threshold (:data:`VISIBLE_THRESHOLD_M`, colours by 5 %)."""
+        position_m = VISIBLE_THRESHOLD_M if position_m is None else float(position_m)
+        if position_m < 0 or not math.isfinite(position_m):
+            raise LineBackendError(f"the visible threshold must be ≥ 0 m, got {position_m}")
+        return Thresholds(position_m, VISIBLE_COLOUR_STEP if position_m > 0 else 0.0)
+
+
+#: Any change is logged (batch iterations, ``refine --rrd``, the replay's last step).
+EXACT = Thresholds()
+#: The iSAM2 replay's visible threshold (m): a line's strip or a trajectory chunk is logged
+#: again once some end / point moved by more than this since it was last logged.
+VISIBLE_THRESHOLD_M = 0.005
+#: ... and a line's colour once its quantity moved by more than this fraction of the scale.
+VISIBLE_COLOUR_STEP = 0.05
+#: Camera centres per trajectory chunk entity (``world/trajectory/<name>/<c>``).
+TRAJECTORY_CHUNK_POSES = 64
+#: Line ids per line bucket entity (``world/lines/<class>/<id // LINE_BUCKET_IDS>``).
+LINE_BUCKET_IDS = 32
+
+
+def line_bucket(entity: str, line_id: int) -> str:
+    """Return the entity of line ``line_id`` in class ``entity``: ``<entity>/<id // 32>``."""
+    return f"{entity}/{int(line_id) // LINE_BUCKET_IDS}"
+
+
+def trajectory_chunk(entity: str, chunk: int) -> str:
+    """Chunk ``chunk`` of a trajectory: centres ``64 c`` to ``64 (c + 1)`` (shared end)."""
+    return f"{entity}/{int(chunk)}"
+
+
+@dataclass(frozen=True, eq=False)
+class DrawnLine:
+    """A line as drawn: class entity, ``(2, 3)`` strip, colour, ramp fraction, label, radius.
+
+    ``ramp`` is the colour's quantity as a fraction of its full scale (clipped to [0, 1]; NaN
+    when the colour is not a ramp: unknown, or weak lines' violet).
+    """
+
+    entity: str
+    strip: np.ndarray
+    colour: tuple[int, int, int]
+    ramp: float
+    label: str
+    radius: float
+
+    def differs(self, other: DrawnLine, thresholds: Thresholds) -> bool:
+        """Whether ``other`` (the same line, same entity and label) must be logged again."""
+        if thresholds.position_m <= 0:
+            if not np.array_equal(self.strip, other.strip):
+                return True
+        elif float(np.max(np.abs(self.strip - other.strip))) > thresholds.position_m:
+            return True
+        if math.isnan(self.ramp) or math.isnan(other.ramp):
+            return not (math.isnan(self.ramp) and math.isnan(other.ramp)) or (
+                self.colour != other.colour)
+        if thresholds.colour_step <= 0:
+            return self.colour != other.colour
+        return abs(self.ramp - other.ramp) > thresholds.colour_step
+
+
+def drawn_lines_of(
+    snapshot: MapSnapshot, colouring: LineColouring, groundtruth: GroundTruth | None
+) -> dict[int, DrawnLine]:
+    """``{id: DrawnLine}`` of a snapshot's lines: entity by quality flag, colours, labels."""
+    lm = snapshot.landmarks
+    if not len(lm.line_ids):
+        return {}
+    values, full_scale = line_colour_values(snapshot, colouring, groundtruth)
+    colours = ramp_colours(values, full_scale)
+    ramps = np.clip(np.asarray(values, dtype=float) / full_scale, 0.0, 1.0)
+    out = {}
+    for k, (line_id, quality, in_graph) in enumerate(
+        zip(lm.line_ids.tolist(), lm.quality, lm.in_graph.tolist(), strict=True)
+    ):
+        weak = quality == WEAK
+        if weak:
+            entity, radius, colour, ramp = LINES_WEAK, RADIUS_THIN, COLOUR_WEAK, math.nan
+        else:
+            entity = LINES_ESTIMATE if in_graph else LINES_LINE_ONLY
+            radius = RADIUS_LANDMARK if in_graph else RADIUS_THIN
+            colour, ramp = tuple(int(c) for c in colours[k]), float(ramps[k])
+        out[int(line_id)] = DrawnLine(entity, lm.endpoints_world[k], colour, ramp,
+                                      line_label(line_id, quality, in_graph), radius)
+    return out
+
+
+class _LineLogger:
+    """Lines in buckets of 32 ids per class entity, a bucket logged again only when changed.
+
+    What the viewer shows at a time is, per bucket, its latest row (Rerun's latest-at): the
+    lines of that bucket as last logged, or nothing after an ``rr.Clear``. A bucket is logged
+    again (with the current state of all its lines) when one of its lines is new, removed,
+    changes class or label, or differs from what was logged beyond the thresholds; a bucket
+    left empty is cleared. Buckets, not one entity per line: an update is a few hundred bytes
+    for the lines that changed together (neighbouring ids are seen together), and the viewer
+    keeps a few dozen entities, not thousands.
+    """
+
+    def __init__(self, recorder: RerunRecorder) -> None:
+        self._recorder = recorder
+        self.logged: dict[int, DrawnLine] = {}
+
+    def update(self, lines: Mapping[int, DrawnLine], thresholds: Thresholds) -> int:
+        dirty: set[str] = set()
+        for line_id, new in lines.items():
+            old = self.logged.get(line_id)
+            if old is None:
+                dirty.add(line_bucket(new.entity, line_id))
+            elif old.entity != new.entity or old.label != new.label:
+                dirty.add(line_bucket(old.entity, line_id))
+                dirty.add(line_bucket(new.entity, line_id))
+            elif old.differs(new, thresholds):
+                dirty.add(line_bucket(new.entity, line_id))
+        for line_id in [j for j in self.logged if j not in lines]:
+            dirty.add(line_bucket(self.logged.pop(line_id).entity, line_id))
+        if not dirty:
+            return 0
+        content: dict[str, list[tuple[int, DrawnLine]]] = defaultdict(list)
+        for line_id, new in lines.items():
+            bucket = line_bucket(new.entity, line_id)
+            if bucket in dirty:
+                content[bucket].append((line_id, new))
+        rr, rec = self._recorder._rr, self._recorder.rec
+        for bucket in sorted(dirty):
+            members = sorted(content.get(bucket, []), key=lambda item: item[0])
+            if not members:
+                rec.log(bucket, rr.Clear(recursive=False))
+                continue
+            rec.log(
+                bucket,
+                rr.LineStrips3D(
+                    [line.strip for _, line in members],
+                    colors=[line.colour for _, line in members],
+                    labels=[line.label for _, line in members],
+                    show_labels=False,
+                    radii=rr.Radius.ui_points(members[0][1].radius),
+                ),
+            )
+            for line_id, line in members:
+                self.logged[line_id] = line
+        return len(dirty)
+
+
+class _StripLogger:
+    """A polyline that grows (a trajectory) as chunks of 64 centres, each logged when changed.
+
+    Chunk ``c`` holds the points ``64 c`` … ``64 (c + 1)`` (the last point is the next
+    chunk's first, so the chunks join). A chunk is logged again when it grew or one of its
+    points moved by more than the threshold since it was last logged; at a growth of one
+    point per frame that is the last chunk only, so the recording grows by O(64) points per
+    frame, not by the whole trajectory. A single point is drawn as a degenerate strip.
+    """
+
+    def __init__(self, recorder: RerunRecorder, entity: str, colour: tuple[int, int, int]):
+        self._recorder = recorder
+        self.entity = entity
+        self.colour = colour
+        self.logged = np.zeros((0, 3))
+        self.chunks = 0
+
+    def update(self, positions: np.ndarray, thresholds: Thresholds) -> int:
+        size = TRAJECTORY_CHUNK_POSES
+        n, old = len(positions), len(self.logged)
+        common = min(n, old)
+        gap = np.abs(positions[:common] - self.logged[:common]).max(axis=1, initial=0.0)
+        moved = np.flatnonzero(gap > thresholds.position_m if thresholds.position_m > 0
+                               else gap != 0)
+        if n != old:  # grown (or shrunk): the points from the old end on
+            moved = np.concatenate([moved, np.arange(max(common - 1, 0), n)])
+        chunks = max(-(-(n - 1) // size), 1) if n else 0
+        dirty = set((moved // size).tolist())
+        dirty |= set((moved[(moved % size == 0) & (moved > 0)] // size - 1).tolist())
+        dirty = {c for c in dirty if c < chunks}
+        rr, rec = self._recorder._rr, self._recorder.rec
+        for c in sorted(dirty):
+            part = positions[c * size: min(c * size + size + 1, n)]
+            if len(part) == 1:
+                part = np.vstack([part, part])
+            rec.log(trajectory_chunk(self.entity, c),
+                    rr.LineStrips3D([part], colors=[self.colour]))
+        for c in range(chunks, self.chunks):
+            rec.log(trajectory_chunk(self.entity, c), rr.Clear(recursive=False))
+        self.logged = positions.copy()
+        self.chunks = chunks
+        return len(dirty)
+
+
 # --------------------------------------------------------------------------- the recorder
 
 
@@ -633,8 +963,14 @@ class RerunRecorder:
 
         self._rr = rr
         self.messages: list[str] = []
+        self._strip_loggers: dict[str, _StripLogger] = {}
+        self._line_logger = _LineLogger(self)
         self.spawned = False
-        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
+        # A file alone needs no low latency: rows are batched into chunks for 5 s (each chunk
+        # costs its own schema in the file: at the default 0.2 s tick, most of a replay's bytes)
+        batcher = None if spawn else rr.ChunkBatcherConfig(flush_tick=FILE_FLUSH_TICK_S)
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id,
+                                      batcher_config=batcher)
         sinks = []
         if spawn:
             if viewer_available():
@@ -755,63 +1091,53 @@ class RerunRecorder:
 
     # -- dynamic content -------------------------------------------------------------------------
 
-    def _strip(self, entity: str, positions: np.ndarray, colour: tuple[int, int, int]) -> None:
-        rr = self._rr
-        if len(positions) >= 2:
-            self.rec.log(entity, rr.LineStrips3D([positions], colors=[colour]))
-        elif len(positions) == 1:
-            self.rec.log(
-                entity, rr.LineStrips3D([np.vstack([positions, positions])], colors=[colour])
-            )
+    def log_trajectory(
+        self,
+        entity: str,
+        positions: np.ndarray,
+        colour: tuple[int, int, int],
+        thresholds: Thresholds = Thresholds(),  # noqa: B008 - frozen dataclass
+    ) -> int:
+        """Log a polyline as chunks ``<entity>/<c>`` that changed (:class:`_StripLogger`)."""
+        logger = self._strip_loggers.get(entity)
+        if logger is None:
+            logger = self._strip_loggers[entity] = _StripLogger(self, entity, colour)
+        return logger.update(np.asarray(positions, dtype=float).reshape(-1, 3), thresholds)
+
+    def log_lines(
+        self,
+        lines: Mapping[int, DrawnLine],
+        thresholds: Thresholds = Thresholds(),  # noqa: B008 - frozen dataclass
+    ) -> int:
+        """Log the buckets of lines that changed (:class:`_LineLogger`); returns how many."""
+        return self._line_logger.update(lines, thresholds)
 
     def log_map(
         self,
         snapshot: MapSnapshot,
         colouring: LineColouring = LineColouring.UNCERTAINTY,
         groundtruth: GroundTruth | None = None,
+        thresholds: Thresholds = Thresholds(),  # noqa: B008 - frozen dataclass
     ) -> None:
-        """Estimated trajectory and lines at the current time."""
-        rr = self._rr
-        self._strip(TRAJECTORY_ESTIMATE, snapshot.positions_world, COLOUR_ESTIMATE)
-        lm = snapshot.landmarks
-        colours = line_colours(snapshot, colouring, groundtruth)
-        labels = lm.labels()
-        weak = lm.weak
-        classes = (
-            (LINES_ESTIMATE, ~weak & lm.in_graph, RADIUS_LANDMARK),
-            (LINES_LINE_ONLY, ~weak & ~lm.in_graph, RADIUS_THIN),
-            (LINES_WEAK, weak, RADIUS_THIN),
+        """Log the estimated trajectory and lines at the current time.
+
+        What changed beyond ``thresholds`` (by default: everything that changed at all).
+        """
+        self.log_trajectory(
+            TRAJECTORY_ESTIMATE, snapshot.positions_world, COLOUR_ESTIMATE, thresholds
         )
-        for entity, mask, radius in classes:
-            index = np.flatnonzero(mask)
-            if len(index) == 0:
-                self.rec.log(entity, rr.Clear(recursive=False))
-                continue
-            self.rec.log(
-                entity,
-                rr.LineStrips3D(
-                    [lm.endpoints_world[k] for k in index],
-                    colors=[COLOUR_WEAK] * len(index) if entity == LINES_WEAK else colours[index],
-                    labels=[labels[k] for k in index],
-                    show_labels=False,
-                    radii=rr.Radius.ui_points(radius),
-                ),
-            )
+        self.log_lines(drawn_lines_of(snapshot, colouring, groundtruth), thresholds)
         if groundtruth is not None:
             frames = [int(f) for f in snapshot.frames if int(f) in groundtruth.poses]
-            self._strip(
+            self.log_trajectory(
                 TRAJECTORY_GROUNDTRUTH,
-                np.array([np.asarray(groundtruth.poses[f].translation()) for f in frames]).reshape(
-                    -1, 3
-                ),
+                _groundtruth_positions(groundtruth, np.array(frames, dtype=np.int64)),
                 COLOUR_GROUNDTRUTH,
             )
 
     def log_odometry(self, positions_world: np.ndarray) -> None:
         """Log the dead-reckoned trajectory (odometry alone)."""
-        self._strip(
-            TRAJECTORY_ODOMETRY, np.asarray(positions_world).reshape(-1, 3), COLOUR_ODOMETRY
-        )
+        self.log_trajectory(TRAJECTORY_ODOMETRY, positions_world, COLOUR_ODOMETRY)
 
     def log_camera(self, world_T_camera: gtsam.Pose3) -> None:
         """Log the current camera: ``Transform3D`` (parent from child: camera → world)."""
@@ -867,18 +1193,11 @@ class RerunRecorder:
             self.rec.log(f"{PLOTS}/{name}", self._rr.Scalars(float(value)))
 
     def log_accuracy(self, snapshot: MapSnapshot, groundtruth: GroundTruth) -> None:
-        """ATE and line errors of ``snapshot`` against the truth (see :mod:`evaluation`)."""
-        report = evaluate(
-            {int(f): p for f, p in zip(snapshot.frames, snapshot.world_T_camera, strict=True)},
-            {
-                int(j): (snapshot.landmarks.directions[k], snapshot.landmarks.moments[k])
-                for k, j in enumerate(snapshot.landmarks.line_ids.tolist())
-            },
-            groundtruth,
-        )
-        self.log_scalar("ate_m", report.ate_rmse_m)
-        self.log_scalar("line_angle_deg", report.line_angle_deg_median)
-        self.log_scalar("line_distance_m", report.line_dist_m_median)
+        """ATE and line errors of ``snapshot`` against the truth (:func:`accuracy_metrics`)."""
+        ate, angle, distance = accuracy_metrics(snapshot, groundtruth)
+        self.log_scalar("ate_m", ate)
+        self.log_scalar("line_angle_deg", angle)
+        self.log_scalar("line_distance_m", distance)
 
 
 # --------------------------------------------------------------------------- replay
@@ -896,12 +1215,239 @@ class ReplayResult:
     iterations_logged: list[int] = field(default_factory=list)
     rrd_path: Path | None = None
     messages: list[str] = field(default_factory=list)
+    #: the iSAM2 replay's incremental map (its counters say how much was re-made)
+    tracker: IncrementalMap | None = None
 
 
 def _odometry_positions(builder: GraphBuilder) -> np.ndarray:
     return np.array(
         [np.asarray(builder.initial_poses[f].translation(), dtype=float) for f in builder.frames]
     ).reshape(-1, 3)
+
+
+#: The replay re-makes a landmark's uncertainty and flag (:meth:`GraphBuilder.line_estimate`)
+#: when its active observations changed other than by new ones, when it is weak and gained
+#: some, when they grew by this factor since, or when its direction turned by more than
+#: :data:`REESTIMATE_ANGLE_DEG`: its information grows with every view, so a good line stays
+#: good while views are only added.
+REESTIMATE_GROWTH = 1.25
+REESTIMATE_ANGLE_DEG = 1.0
+#: Between re-makes a landmark's ends follow its line and its cameras; they are made again
+#: from the views when that moved them by more than this (m) since they were made.
+REMAKE_DRIFT_M = 0.02
+
+
+@dataclass(eq=False)
+class _LandmarkCache:
+    """What the incremental replay keeps of one landmark (see :class:`IncrementalMap`)."""
+
+    signature: tuple[int, int] = (-1, -1)
+    observations: tuple[int, ...] = ()
+    estimate: LineEstimate | None = None
+    estimate_active: int = 0
+    extent: np.ndarray | None = None
+    #: rows (into the poses) of the views of the extent, and their centroid then
+    view_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    #: the extent, the views' centroid and the direction when the extent was last made
+    made_extent: np.ndarray | None = None
+    made_centroid: np.ndarray = field(default_factory=lambda: np.full(3, math.nan))
+    made_d: np.ndarray = field(default_factory=lambda: np.full(3, math.nan))
+    squared_px2: float = 0.0
+    pairs: int = 0
+
+
+class IncrementalMap:
+    """The replay's map at every frame, re-computing only the landmarks that changed.
+
+    :func:`snapshot_from_values` makes every landmark's uncertainty, extent and residuals at
+    every frame: O(landmarks × views) per frame, quadratic over a log. This keeps them per
+    landmark and re-makes the extent and residuals when the landmark's active observations
+    changed (it was seen in the frame, gated, readmitted), and the uncertainty and quality
+    flag by :data:`REESTIMATE_GROWTH` and :data:`REESTIMATE_ANGLE_DEG`. Between re-makes the
+    ends follow the current line and the centroid of the views' cameras (the whole trajectory
+    drifts a little at every update) and are re-made when that moved them by more than
+    :data:`REMAKE_DRIFT_M`. The lines (d, m) and the poses are read at every frame (cheap:
+    ``extractPose3`` is one C++ call), so every drawn end is on the current line and the
+    accuracy plots are of the current estimate; the reprojection RMSE sums each landmark's
+    residuals as of its last re-make. With exact thresholds (``Thresholds()``) every landmark
+    is re-made at every frame.
+    """
+
+    def __init__(self, builder: GraphBuilder, thresholds: Thresholds) -> None:
+        self.builder = builder
+        self.thresholds = thresholds
+        self.lines: dict[int, _LandmarkCache] = {}
+        self._frames: list[int] = []
+        self._row_of: dict[int, int] = {}
+        self.recomputed = 0
+        self.reestimated = 0
+
+    def _pose_rows(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+        """Poses of ``values`` as ``(frames, (k, 12) rows)`` in frame order (key order)."""
+        poses = gtsam.utilities.extractPose3(values)
+        if len(poses) != len(self._frames):
+            frames = sorted(f for f in self.builder.frames if values.exists(pose_key(f)))
+            if len(frames) != len(poses):
+                raise LineBackendError("the estimate holds poses of unknown frames")
+            self._frames = frames
+            self._row_of = {f: k for k, f in enumerate(frames)}
+        return np.array(self._frames, dtype=np.int64), poses
+
+    def snapshot(self, values: gtsam.Values) -> MapSnapshot:
+        """Return the map at ``values`` (the iSAM2 estimate after a frame's update)."""
+        builder = self.builder
+        frames, poses = self._pose_rows(values)
+        positions = poses[:, 9:]
+        rotations = poses[:, :9].reshape(-1, 3, 3)
+        active = ObservationState.ACTIVE
+        current: dict[int, _LandmarkCache] = {}
+        lines: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        changed: list[int] = []
+        reestimate: list[int] = []
+        for line_id in builder.landmarks():
+            u_key, w_key = line_u_key(line_id), line_w_key(line_id)
+            if not values.exists(u_key) or not values.exists(w_key):
+                continue
+            track = builder.tracks[line_id]
+            cache = self.lines.get(line_id) or _LandmarkCache()
+            current[line_id] = cache
+            lines[line_id] = line_from_orthonormal(values.atRot3(u_key), values.atRot2(w_key))
+            signature = (len(track), track.states.count(active))
+            if signature == cache.signature:
+                continue
+            observations = tuple(track.observations_in(active))
+            appended = observations[: len(cache.observations)] == cache.observations
+            cache.signature, cache.observations = signature, observations
+            cache.view_rows = np.array(
+                [self._row_of[track.frames[k]] for k in observations], dtype=np.int64
+            )
+            changed.append(line_id)
+            if (
+                cache.estimate is None
+                or not appended
+                or cache.estimate.quality == WEAK
+                or len(observations) >= REESTIMATE_GROWTH * cache.estimate_active
+            ):
+                reestimate.append(line_id)
+        self.lines = current
+        changed_set = set(changed)
+        # The others follow their line and their cameras (the whole trajectory drifts a little
+        # at every update): ends moved with the centroid of the views' cameras and put back on
+        # the current line; re-made from their views when that moved them by more than
+        # REMAKE_DRIFT_M since they were made, or their direction turned by more than
+        # REESTIMATE_ANGLE_DEG (with exact thresholds: whenever anything changed).
+        candidates = [
+            j for j, c in current.items() if j not in changed_set and c.extent is not None
+        ]
+        if candidates:
+            self._follow(candidates, current, lines, positions, changed, reestimate)
+        for line_id in reestimate:
+            cache = current[line_id]
+            cache.estimate = (
+                builder.line_estimate(line_id, values) if len(cache.observations) >= 2 else None
+            )
+            cache.estimate_active = len(cache.observations)
+        self.reestimated += len(reestimate)
+        self._refresh(changed, lines, values, positions)
+        return self._snapshot(frames, positions, rotations, lines)
+
+    def _follow(self, candidates, current, lines, positions, changed, reestimate) -> None:
+        d = np.array([lines[j][0] for j in candidates])
+        m = np.array([lines[j][1] for j in candidates])
+        rows = [current[j].view_rows for j in candidates]
+        sizes = np.array([len(r) for r in rows])
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        centroids = np.add.reduceat(positions[np.concatenate(rows)], starts, axis=0)
+        centroids /= sizes[:, None]
+        made = np.array([current[j].made_centroid for j in candidates])
+        made_d = np.array([current[j].made_d for j in candidates])
+        shift = centroids - made
+        # the made ends, shifted with the cameras, onto the current line (feet of the points)
+        ends = np.array([current[j].made_extent for j in candidates]) + shift[:, None, :]
+        foot = np.cross(d, m)[:, None, :] + np.einsum("nkj,nj->nk", ends, d)[..., None] * d[
+            :, None, :]
+        drift = np.abs(foot - np.array([current[j].made_extent for j in candidates])).max(
+            axis=(1, 2))
+        turned = np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", d, made_d)), 0, 1)))
+        if self.thresholds.position_m > 0:
+            remake = (drift > REMAKE_DRIFT_M) | (turned > REESTIMATE_ANGLE_DEG) | ~np.isfinite(
+                drift)
+        else:
+            remake = np.ones(len(candidates), dtype=bool)
+        for k, line_id in enumerate(candidates):
+            if remake[k]:
+                changed.append(line_id)
+                if turned[k] > REESTIMATE_ANGLE_DEG:
+                    reestimate.append(line_id)
+            else:
+                current[line_id].extent = foot[k]
+
+    def _refresh(self, changed, lines, values, positions) -> None:
+        """Re-make the extents and residuals of the ``changed`` landmarks."""
+        builder = self.builder
+        self.recomputed += len(changed)
+        entries, owners = [], []
+        pairs: list[tuple[int, int]] = []
+        for line_id in changed:
+            cache = self.lines[line_id]
+            pairs.extend((line_id, k) for k in cache.observations)
+            cache.extent = None
+            if cache.estimate is None or len(cache.observations) < 2:
+                continue
+            d, m = lines[line_id]
+            estimate = cache.estimate
+            entries.append((builder.tracks[line_id], LineEstimate(
+                line_id, d, m, cache.observations, estimate.uncertainty, estimate.quality)))
+            owners.append(line_id)
+        for line_id, extent in zip(owners, map_extents(builder, entries, values), strict=True):
+            cache = self.lines[line_id]
+            d, m = lines[line_id]
+            if (extent is not None and np.all(np.isfinite(extent)) and np.all(np.isfinite(d))
+                    and np.all(np.isfinite(m))):
+                cache.extent = cache.made_extent = np.asarray(extent, dtype=float)
+            cache.made_centroid = positions[cache.view_rows].mean(axis=0)
+            cache.made_d = np.asarray(d, dtype=float)
+        if pairs:
+            squared = builder.squared_errors_px(pairs, values)
+            index = 0
+            for line_id in changed:
+                cache = self.lines[line_id]
+                count = len(cache.observations)
+                cache.squared_px2 = float(np.sum(squared[index: index + count]))
+                cache.pairs = count
+                index += count
+
+    def _snapshot(self, frames, positions, rotations, lines) -> MapSnapshot:
+        drawn = [(j, c) for j, c in self.lines.items()
+                 if c.extent is not None and c.estimate is not None]
+        pairs = sum(c.pairs for c in self.lines.values())
+        rmse = math.nan
+        if pairs:
+            rmse = float(np.sqrt(sum(c.squared_px2 for c in self.lines.values()) / (2 * pairs)))
+        if drawn:
+            sigma = [c.estimate.uncertainty.position_sigma_m for _, c in drawn]
+            landmarks = LandmarkSnapshot(
+                np.array([j for j, _ in drawn], dtype=np.int64),
+                np.array([lines[j][0] for j, _ in drawn], dtype=float),
+                np.array([lines[j][1] for j, _ in drawn], dtype=float),
+                np.array([c.extent for _, c in drawn], dtype=float),
+                np.array([x if math.isfinite(x) else math.nan for x in sigma], dtype=float),
+                np.full(len(drawn), math.nan),
+                np.array([c.estimate.quality for _, c in drawn], dtype=object),
+                np.ones(len(drawn), dtype=bool),
+            )
+        else:
+            landmarks = LandmarkSnapshot.empty()
+        return MapSnapshot(
+            frames=frames,
+            world_T_camera=(),
+            landmarks=landmarks,
+            reprojection_rmse_px=rmse,
+            active_observations=pairs,
+            lines_without_extent=len(self.lines) - len(drawn),
+            positions=positions,
+            rotations=rotations,
+        )
 
 
 def replay_isam(
@@ -913,26 +1459,46 @@ def replay_isam(
     graph_config: GraphConfig = GraphConfig(),  # noqa: B008 - frozen dataclass
     isam_config: IsamConfig = IsamConfig(),  # noqa: B008 - frozen dataclass
     on_step: Callable[[int, IsamRunner], None] | None = None,
+    thresholds: Thresholds | None = None,
 ) -> ReplayResult:
     """Run iSAM2 frame by frame and log the state after every update on the ``frame`` timeline.
 
-    After the last frame, :meth:`IsamRunner.finish` (final gate and relinearisations) is
-    logged at ``frame = last + 1``, with the line-only estimates of the tracks that are not
-    landmarks (:meth:`GraphBuilder.line_only_estimates`, as the pipeline's map): the lines
-    there are those of ``refine``'s map, with their quality flags.
+    Each frame logs what changed beyond ``thresholds`` (default :meth:`Thresholds.visible`,
+    :data:`VISIBLE_THRESHOLD_M`): the landmarks through :class:`IncrementalMap`, the lines in
+    buckets and the trajectories in chunks (:class:`_LineLogger`, :class:`_StripLogger`), so
+    the recording and the time beyond the backend grow with frames and changes, not with
+    frames × map. After the last frame, :meth:`IsamRunner.finish` (final gate and
+    relinearisations) is logged at ``frame = last + 1`` exactly (:func:`snapshot_from_values`,
+    every change logged), with the line-only estimates of the tracks that are not landmarks
+    (:meth:`GraphBuilder.line_only_estimates`, as the pipeline's map): the lines there are
+    those of ``refine``'s map, with their quality flags.
     """
     if not frames:
         raise LineBackendError("the log holds no frames")
+    thresholds = Thresholds.visible() if thresholds is None else thresholds
     builder = GraphBuilder(header, graph_config)
     runner = IsamRunner(builder, isam_config)
+    tracker = IncrementalMap(builder, thresholds)
     recorder.log_setup(header, groundtruth)
     logged = []
-    snapshot = MapSnapshot(np.zeros(0, np.int64), (), LandmarkSnapshot.empty())
+    odometry: list[np.ndarray] = []
+    truth: list[np.ndarray] = []
     for frame in frames:
         stats: UpdateStats = runner.step(frame)
-        recorder.set_frame(frame.frame, frame.stamp)
-        snapshot = snapshot_from_values(builder, runner.estimate)
-        _log_state(recorder, builder, snapshot, colouring, groundtruth)
+        recorder.set_frame(frame.frame, stamp=frame.stamp)
+        snapshot = tracker.snapshot(runner.estimate)
+        recorder.log_trajectory(TRAJECTORY_ESTIMATE, snapshot.positions_world, COLOUR_ESTIMATE,
+                                thresholds)
+        recorder.log_lines(drawn_lines_of(snapshot, colouring, groundtruth), thresholds)
+        odometry.extend(np.asarray(builder.initial_poses[f].translation(), dtype=float)
+                        for f in builder.frames[len(odometry):])
+        recorder.log_odometry(np.array(odometry))
+        if groundtruth is not None:
+            truth.extend(np.asarray(groundtruth.poses[int(f)].translation(), dtype=float)
+                         for f in snapshot.frames[len(truth):] if int(f) in groundtruth.poses)
+            recorder.log_trajectory(TRAJECTORY_GROUNDTRUTH, np.array(truth), COLOUR_GROUNDTRUTH)
+            recorder.log_accuracy(snapshot, groundtruth)
+        _log_counts(recorder, snapshot)
         recorder.log_scalar("outliers", runner.outliers_removed)
         recorder.log_scalar("update_ms", 1e3 * stats.update_seconds)
         if runner.estimate.exists(pose_key(frame.frame)):
@@ -951,7 +1517,8 @@ def replay_isam(
     recorder.log_image(frame_image(builder, frames[-1], runner.estimate, snapshot))
     logged.append(final_frame)
     return ReplayResult(
-        builder, snapshot, runner=runner, values=runner.estimate, frames_logged=logged
+        builder, snapshot, runner=runner, values=runner.estimate, frames_logged=logged,
+        tracker=tracker,
     )
 
 

@@ -19,10 +19,12 @@ FRAMES = 14
 
 
 def timeline_points(path, entity: str, component: str, timeline: str) -> dict[int, object]:
-    """``{time: value}`` of one component read back from an .rrd."""
+    """``{time: value}`` of one component read back from an .rrd (the entity or below it)."""
     out = {}
     for chunk in rerun_chunk.RrdReader(path).stream():
-        if chunk.entity_path != "/" + entity:
+        if chunk.entity_path != "/" + entity and not chunk.entity_path.startswith(
+            "/" + entity + "/"
+        ):
             continue
         batch = chunk.to_record_batch()
         if timeline not in batch.schema.names or component not in batch.schema.names:
@@ -58,7 +60,9 @@ def test_replay_isam_with_groundtruth(log_files, capsys):
     assert code == 0
     text = capsys.readouterr().out
     assert "saved" in text and str(out) in text
-    strips = timeline_points(out, viz.TRAJECTORY_ESTIMATE, "LineStrips3D:strips", "frame")
+    # one chunk (64 centres) holds the whole trajectory; it grows at every frame
+    chunk = viz.trajectory_chunk(viz.TRAJECTORY_ESTIMATE, 0)
+    strips = timeline_points(out, chunk, "LineStrips3D:strips", "frame")
     assert sorted(strips) == list(range(FRAMES + 1))
     lengths = [len(strips[f][0]) for f in range(1, FRAMES)]
     assert lengths == list(range(2, FRAMES + 1))  # the trajectory grows one pose per frame
@@ -115,7 +119,9 @@ def test_mode_vocabulary_is_the_pipelines_with_isam_a_deprecated_alias(log_files
         captured = capsys.readouterr()
         assert "replay (isam2)" in captured.out
         assert ("deprecated" in captured.err) == (mode == "isam"), captured.err
-        strips[mode] = timeline_points(out, viz.TRAJECTORY_ESTIMATE, "LineStrips3D:strips", "frame")
+        strips[mode] = timeline_points(
+            out, viz.trajectory_chunk(viz.TRAJECTORY_ESTIMATE, 0), "LineStrips3D:strips", "frame"
+        )
     assert sorted(strips["isam2"]) == list(range(5))
     assert strips["isam"] == strips["isam2"]  # the alias runs the same replay
 

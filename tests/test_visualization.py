@@ -75,13 +75,86 @@ class Recording:
         return values[-1]
 
 
+    def children(self, prefix: str) -> list[str]:
+        """Entities below ``prefix`` (bucket or chunk entities), by their numeric suffix."""
+        start = "/" + prefix + "/"
+        found = {e for e in self.entities() if e.startswith(start) and "/" not in e[len(start):]}
+        return sorted(found, key=lambda e: int(e[len(start):]))
+
+    def latest_at(self, entity: str, timeline: str, time: int) -> dict[str, object]:
+        """Rerun's latest-at of one entity (path with a leading ``/``): ``{component: value}``.
+
+        The components of its last row at a time ≤ ``time`` on ``timeline``; empty when that
+        row is an ``rr.Clear`` or there is none. Rows of one time: the last one in the file.
+        """
+        best: tuple[int, int] | None = None
+        rows: dict[str, object] = {}
+        order = 0
+        for (ent, component), values in self.rows.items():
+            if ent != entity:
+                continue
+            for stamp, value in values:
+                order += 1
+                t = stamp.get(timeline)
+                if t is None or t > time or value is None:
+                    continue
+                if best is None or t > best[0]:
+                    best, rows = (t, order), {}
+                if t == best[0]:
+                    rows[component] = value
+        if "Clear:is_recursive" in rows:
+            return {}
+        return rows
+
+
+def times_logged(rec: Recording, prefix: str, timeline: str) -> list[int]:
+    """The times at which any entity below ``prefix`` was logged (sorted)."""
+    times = set()
+    for entity in rec.children(prefix):
+        for (ent, _), values in rec.rows.items():
+            if ent == entity:
+                times.update(s[timeline] for s, _ in values if timeline in s)
+    return sorted(times)
+
+
+def class_rows(rec: Recording, entity: str, timeline: str, time: int) -> dict[str, list]:
+    """The lines of one class entity at ``time`` (latest-at of each of its buckets), joined:
+    ``{"strips": [...], "labels": [...], "colors": [...], "radii": [...]}``."""
+    out: dict[str, list] = defaultdict(list)
+    for bucket in rec.children(entity):
+        rows = rec.latest_at(bucket, timeline, time)
+        strips = rows.get("LineStrips3D:strips", [])
+        if not strips:
+            continue
+        for key in ("strips", "labels", "colors"):
+            values = rows.get(f"LineStrips3D:{key}", [])
+            assert len(values) == len(strips), (bucket, key)
+            out[key].extend(values)
+        radii = rows["LineStrips3D:radii"]
+        out["radii"].extend(radii if len(radii) > 1 else radii * len(strips))
+    return out
+
+
+def trajectory_at(rec: Recording, entity: str, timeline: str, time: int) -> np.ndarray:
+    """``(k, 3)`` polyline of a chunked trajectory at ``time`` (chunks share their ends)."""
+    parts = []
+    for c, chunk in enumerate(rec.children(entity)):
+        assert chunk.endswith(f"/{c}"), chunk
+        strips = rec.latest_at(chunk, timeline, time).get("LineStrips3D:strips", [])
+        if not strips:
+            break
+        assert len(strips) == 1
+        part = np.array(strips[0], dtype=float)
+        parts.append(part if c == 0 else part[1:])
+    return np.concatenate(parts) if parts else np.zeros((0, 3))
+
+
 def labelled_strips(rec: Recording, entity: str, timeline: str, time: int) -> dict[int, np.ndarray]:
     """``{line id: (2, 3) strip}`` of one line entity at one time (empty when cleared)."""
-    strips = rec.series(entity, "LineStrips3D:strips", timeline).get(time, [])
-    labels = rec.series(entity, "LineStrips3D:labels", timeline).get(time, [])
-    assert len(strips) == len(labels), entity
+    rows = class_rows(rec, entity, timeline, time)
     return {
-        int(label.split()[0]): np.array(strip) for label, strip in zip(labels, strips, strict=True)
+        int(label.split()[0]): np.array(strip)
+        for label, strip in zip(rows["labels"], rows["strips"], strict=True)
     }
 
 
@@ -89,20 +162,16 @@ def drawn_lines(rec: Recording, timeline: str, time: int) -> dict[int, dict]:
     """Every estimated line at one time, from all line entities: strip, label, entity, colour."""
     out: dict[int, dict] = {}
     for entity in (viz.LINES_ESTIMATE, viz.LINES_LINE_ONLY, viz.LINES_WEAK):
-        strips = rec.series(entity, "LineStrips3D:strips", timeline).get(time, [])
-        labels = rec.series(entity, "LineStrips3D:labels", timeline).get(time, [])
-        colours = rec.series(entity, "LineStrips3D:colors", timeline).get(time, [])
-        radii = rec.series(entity, "LineStrips3D:radii", timeline).get(time, [])
-        assert len(strips) == len(labels) == len(colours), entity
-        for k, (label, strip) in enumerate(zip(labels, strips, strict=True)):
+        rows = class_rows(rec, entity, timeline, time)
+        for k, (label, strip) in enumerate(zip(rows["labels"], rows["strips"], strict=True)):
             line_id = int(label.split()[0])
             assert line_id not in out, f"line {line_id} drawn twice"
             out[line_id] = {
                 "strip": np.array(strip),
                 "label": label,
                 "entity": entity,
-                "colour": colours[k],
-                "radius": radii[k] if len(radii) > 1 else radii[0],
+                "colour": rows["colors"][k],
+                "radius": rows["radii"][k],
             }
     return out
 
@@ -223,9 +292,9 @@ def isam_replay(noisy_log, tmp_path_factory):
 def test_replay_holds_every_entity_and_frame(isam_replay, noisy_log):
     result, rec, _ = isam_replay
     expected = {
-        viz.TRAJECTORY_ESTIMATE,
-        viz.TRAJECTORY_ODOMETRY,
-        viz.TRAJECTORY_GROUNDTRUTH,
+        viz.trajectory_chunk(viz.TRAJECTORY_ESTIMATE, 0),
+        viz.trajectory_chunk(viz.TRAJECTORY_ODOMETRY, 0),
+        viz.trajectory_chunk(viz.TRAJECTORY_GROUNDTRUTH, 0),
         viz.CAMERA,
         viz.IMAGE,
         viz.SEGMENTS_INLIERS,
@@ -233,14 +302,13 @@ def test_replay_holds_every_entity_and_frame(isam_replay, noisy_log):
         viz.SEGMENTS_DUPLICATES,
         viz.SEGMENTS_UNUSED,
         viz.REPROJECTIONS,
-        viz.LINES_ESTIMATE,
-        viz.LINES_LINE_ONLY,
-        viz.LINES_WEAK,
         viz.LINES_GROUNDTRUTH,
         *(f"plots/{n}" for n in viz.PLOT_NAMES),
     }
     assert {"/" + e for e in expected} <= rec.entities()
-    frames = sorted(rec.series(viz.TRAJECTORY_ESTIMATE, "LineStrips3D:strips", "frame"))
+    for entity in viz.LINE_ENTITIES:  # the lines of a class in buckets of ids
+        assert rec.children(entity), entity
+    frames = times_logged(rec, viz.TRAJECTORY_ESTIMATE, "frame")
     assert frames == list(range(FRAMES + 1))  # every frame, and the state after finish()
     assert sorted(rec.series(viz.CAMERA, "Transform3D:translation", "frame")) == list(range(FRAMES))
     assert rec.blueprints, "the default blueprint was not saved"
@@ -248,30 +316,98 @@ def test_replay_holds_every_entity_and_frame(isam_replay, noisy_log):
 
 def test_trajectory_grows_and_equals_an_independent_isam_run(isam_replay, independent_run):
     result, rec, _ = isam_replay
-    strips = rec.series(viz.TRAJECTORY_ESTIMATE, "LineStrips3D:strips", "frame")
     positions, _ = independent_run
     for frame, expected in positions.items():
-        logged = np.array(strips[frame][0])
+        logged = trajectory_at(rec, viz.TRAJECTORY_ESTIMATE, "frame", frame)
         if frame == 0:  # one pose: drawn as a degenerate strip
             logged = logged[:1]
         assert logged.shape == expected.shape
-        np.testing.assert_allclose(logged, expected, atol=F32_TOL * 10, rtol=F32_TOL)
+        # within the visible threshold at every frame, exact after finish()
+        tolerance = viz.VISIBLE_THRESHOLD_M if frame < FRAMES else 0.0
+        np.testing.assert_allclose(logged, expected, atol=tolerance + F32_TOL * 10, rtol=F32_TOL)
     assert sorted(positions) == list(range(FRAMES + 1))  # every step, and after finish()
+
+
+def test_map_at_every_frame_is_the_backends_map_within_the_threshold(isam_replay, noisy_log):
+    """Latest-at at every frame against the exact map of an independent iSAM2 run at that frame
+    (:func:`viz.snapshot_from_values`): the same lines, with the same labels (quality flag and
+    kind); every drawn end within the visible threshold of the current line; the lines observed
+    in that frame (re-made from their views) drawn exactly as the exact map draws them."""
+    _, rec, _ = isam_replay
+    builder = GraphBuilder(noisy_log.header)
+    runner = IsamRunner(builder)
+    exact_checked = 0
+    for frame in noisy_log.frames:
+        runner.step(frame)
+        exact = viz.snapshot_from_values(builder, runner.estimate).landmarks
+        logged = drawn_lines(rec, "frame", frame.frame)
+        assert set(logged) == set(exact.line_ids.tolist()), frame.frame
+        seen = set(frame.track_ids.tolist())
+        for k, (line_id, label) in enumerate(zip(exact.line_ids.tolist(), exact.labels(),
+                                                 strict=True)):
+            drawn = logged[line_id]
+            assert drawn["label"] == label, (frame.frame, line_id)
+            d, m = exact.directions[k], exact.moments[k]
+            off = np.linalg.norm(np.cross(drawn["strip"], d) - m, axis=1)
+            assert off.max() <= viz.VISIBLE_THRESHOLD_M + 1e-4, (frame.frame, line_id)
+            if line_id in seen:
+                np.testing.assert_allclose(drawn["strip"], exact.endpoints_world[k], atol=1e-4)
+                exact_checked += 1
+    assert exact_checked >= 15
+
+
+def test_line_buckets_clear_removed_lines_and_move_lines_between_classes(tmp_path):
+    """Only changed buckets are logged; a removed line disappears (its bucket cleared when
+    empty), a line whose flag changes leaves its old class; latest-at gives the state."""
+    path = tmp_path / "buckets.rrd"
+
+    def line(entity, x, quality="good"):
+        return viz.DrawnLine(entity, np.array([[x, 0.0, 0.0], [x, 1.0, 0.0]]), (0, 220, 40),
+                             0.0, f"{int(x)} {quality} landmark", viz.RADIUS_LANDMARK)
+
+    with viz.RerunRecorder(path) as recorder:
+        recorder.set_frame(0)
+        first = {1: line(viz.LINES_ESTIMATE, 1), 2: line(viz.LINES_ESTIMATE, 2),
+                 40: line(viz.LINES_ESTIMATE, 40)}
+        assert recorder.log_lines(first, viz.Thresholds.visible()) == 2  # buckets 0 and 1
+        recorder.set_frame(1)
+        moved = dict(first)
+        moved[2] = line(viz.LINES_ESTIMATE, 2.001)  # below the threshold: nothing logged
+        assert recorder.log_lines(moved, viz.Thresholds.visible()) == 0
+        recorder.set_frame(2)
+        second = {1: line(viz.LINES_WEAK, 1, "weak"), 2: first[2]}  # 40 removed, 1 weak
+        assert recorder.log_lines(second, viz.Thresholds.visible()) == 3
+    rec = Recording(path)
+    assert set(drawn_lines(rec, "frame", 0)) == set(drawn_lines(rec, "frame", 1)) == {1, 2, 40}
+    final = drawn_lines(rec, "frame", 2)
+    assert set(final) == {1, 2}
+    assert final[1]["entity"] == viz.LINES_WEAK and final[2]["entity"] == viz.LINES_ESTIMATE
+    assert rec.latest_at("/" + viz.line_bucket(viz.LINES_ESTIMATE, 40), "frame", 2) == {}
+    assert rec.latest_at("/" + viz.line_bucket(viz.LINES_ESTIMATE, 40), "frame", 1)
+
+
+def test_recording_size_is_linear_in_frames(tmp_path):
+    """Bytes per frame of a replay at 2N frames at most 1.3× those at N (the old recording,
+    which logged the whole map and trajectories at every frame, grew per frame with N)."""
+    sizes = {}
+    for frames in (24, 48):
+        log = simulate("room", frames=frames, seed=3, config=ObservationConfig())
+        path = tmp_path / f"room{frames}.rrd"
+        with viz.RerunRecorder(path) as recorder:
+            viz.replay_isam(log.header, log.frames, recorder, log.groundtruth)
+        sizes[frames] = path.stat().st_size / frames
+    assert sizes[48] <= 1.3 * sizes[24], sizes
 
 
 def test_odometry_trajectory_is_dead_reckoning(isam_replay, noisy_log):
     _, rec, _ = isam_replay
-    strip = np.array(
-        rec.series(viz.TRAJECTORY_ODOMETRY, "LineStrips3D:strips", "frame")[FRAMES - 1][0]
-    )
+    strip = trajectory_at(rec, viz.TRAJECTORY_ODOMETRY, "frame", FRAMES - 1)
     chain = [noisy_log.frames[0].world_T_camera]
     for frame in noisy_log.frames[1:]:
         chain.append(chain[-1].compose(frame.previous_T_current))
     expected = np.array([np.asarray(p.translation()) for p in chain])
     np.testing.assert_allclose(strip, expected, atol=1e-4)
-    gt = np.array(
-        rec.series(viz.TRAJECTORY_GROUNDTRUTH, "LineStrips3D:strips", "frame")[FRAMES - 1][0]
-    )
+    gt = trajectory_at(rec, viz.TRAJECTORY_GROUNDTRUTH, "frame", FRAMES - 1)
     true = np.array(
         [np.asarray(noisy_log.groundtruth.poses[f].translation()) for f in range(FRAMES)]
     )
@@ -312,11 +448,11 @@ def test_logged_lines_lie_on_the_true_lines(isam_replay, noisy_log):
     distances = [worst_distance(j, strip) for j, strip in logged.items()]
     assert np.median(distances) < 0.15  # 16 noisy frames, σ = 1 px: a few cm typical
     # Colours by error: the line farthest from its truth is the reddest (least green).
-    colours = rec.series(viz.LINES_ESTIMATE, "LineStrips3D:colors", "frame")[FRAMES]
+    colours = class_rows(rec, viz.LINES_ESTIMATE, "frame", FRAMES)["colors"]
     assert len(colours) == len(logged)
     green = np.array([(c >> 16) & 0xFF for c in colours])  # packed RGBA: 0xRRGGBBAA
     assert green[int(np.argmax(distances))] <= green[int(np.argmin(distances))]
-    weak = rec.series(viz.LINES_WEAK, "LineStrips3D:colors", "frame")[FRAMES]
+    weak = class_rows(rec, viz.LINES_WEAK, "frame", FRAMES)["colors"]
     assert weak and set(weak) == {packed_rgb(viz.COLOUR_WEAK)}
 
 
@@ -461,8 +597,9 @@ def test_conventions_make_image_and_3d_view_agree(noise_free_log, tmp_path):
     """
     path = tmp_path / "nf.rrd"
     with viz.RerunRecorder(path) as recorder:
-        viz.replay_isam(
-            noise_free_log.header, noise_free_log.frames, recorder, noise_free_log.groundtruth
+        viz.replay_isam(  # exact: the strips are the landmarks at each step
+            noise_free_log.header, noise_free_log.frames, recorder, noise_free_log.groundtruth,
+            thresholds=viz.EXACT,
         )
     rec = Recording(path)
     import rerun as rr
@@ -583,7 +720,7 @@ def test_record_refinement_logs_the_map_endpoints(noisy_log, refined, tmp_path):
     assert set(logged) == set(expected)
     for j, drawn in logged.items():
         np.testing.assert_allclose(drawn["strip"], expected[j], atol=1e-4)
-    strip = np.array(rec.series(viz.TRAJECTORY_ESTIMATE, "LineStrips3D:strips", "iteration")[0][0])
+    strip = trajectory_at(rec, viz.TRAJECTORY_ESTIMATE, "iteration", 0)
     poses = np.array([np.asarray(p.world_T_camera.translation()) for p in refined.line_map.poses])
     np.testing.assert_allclose(strip, poses, atol=1e-4)
     assert viz.record_refinement(refined, None, spawn=False) is None
@@ -744,8 +881,8 @@ def test_refine_batch_records_every_lm_iteration(noisy_log, tmp_path):
                             RefineConfig(mode=Mode.BATCH, record_iterations=True))
     assert len(refined.iteration_maps) == refined.stats.lm_iterations + 1 >= 2
     rec = Recording(path)
-    logged = rec.series(viz.TRAJECTORY_ESTIMATE, "LineStrips3D:strips", "iteration")
-    assert sorted(logged) == list(range(len(refined.iteration_maps)))
+    logged = times_logged(rec, viz.TRAJECTORY_ESTIMATE, "iteration")
+    assert logged == list(range(len(refined.iteration_maps)))
     # the last iterate's map is replaced by the final map (with the line-only estimates)
     for iteration in sorted({0, (len(refined.iteration_maps) - 1) // 2}):
         strips = drawn_lines(rec, "iteration", iteration)

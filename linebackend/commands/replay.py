@@ -63,6 +63,14 @@ def add_parser(subparsers) -> None:
     )
     parser.add_argument("--max-frames", type=int, default=None, help="replay only the first N")
     parser.add_argument("--iterations", type=int, default=20, help="batch: at most N iterations")
+    parser.add_argument(
+        "--visible-threshold",
+        type=float,
+        default=None,
+        metavar="M",
+        help="iSAM2: log a line or trajectory chunk again once it moved by more than M metres "
+        "(default 0.005; 0: every change, a larger recording)",
+    )
     add_recording_arguments(parser)
     parser.set_defaults(func=run)
 
@@ -102,7 +110,10 @@ def run(args: argparse.Namespace) -> int:
         fallback_path=fallback,
     ) as recorder:
         if mode is ReplayMode.ISAM2:
-            result = viz.replay_isam(header, frames, recorder, groundtruth, colouring)
+            result = viz.replay_isam(
+                header, frames, recorder, groundtruth, colouring,
+                thresholds=viz.Thresholds.visible(args.visible_threshold),
+            )
             steps = f"{len(result.frames_logged)} frame steps"
         else:
             result = viz.replay_batch(
