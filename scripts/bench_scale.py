@@ -185,14 +185,18 @@ def bench(args) -> dict:
 def checks(rows: list[dict]) -> list[dict]:
     """Issue 12's two checks on the table."""
     growth = rows[-1]["refine_per_frame_rel"]
-    worst = max(rows, key=lambda r: r["ratio"] if math.isfinite(r["ratio"]) else math.inf)
+    measured = [r for r in rows if math.isfinite(r["ratio"])] or rows
+    worst = max(measured, key=lambda r: r["ratio"])
+    missing = len(rows) - len(measured) if measured is not rows else len(rows)
     return [
         {"name": f"refine time/frame at {rows[-1]['frames']} frames <= {MAX_PER_FRAME_GROWTH}x "
                  f"that at {rows[0]['frames']}",
          "value": growth, "passed": bool(growth <= MAX_PER_FRAME_GROWTH)},
         {"name": f"refine <= {MAX_RATIO}x the point pipeline at every size "
-                 f"(worst: {worst['frames']} frames)",
-         "value": worst["ratio"], "passed": bool(worst["ratio"] <= MAX_RATIO)},
+                 f"(worst: {worst['frames']} frames"
+                 + (f"; {missing} size(s) without a ratio: runs failed" if missing else "")
+                 + ")",
+         "value": worst["ratio"], "passed": bool(worst["ratio"] <= MAX_RATIO and not missing)},
     ]
 
 
