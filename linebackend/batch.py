@@ -38,8 +38,14 @@ class BatchConfig:
 
     max_iterations: int = 30
     relative_error_tol: float = 1e-8
-    absolute_error_tol: float = 1e-14
-    outlier_rounds: int = 1
+    #: an accepted step lowering the cost (½ χ²) by less than this ends LM: the estimate is
+    #: then within ~√(2 × tol) of the optimum in the posterior's own metric (the iSAM2
+    #: mode's final LM stops at 1.0; the batch refinement is the tighter one)
+    absolute_error_tol: float = 0.05
+    #: see :class:`linebackend.levenberg_marquardt.LMParams`
+    lambda_schedule: str = "nielsen"
+    diagonal_damping: bool = True
+    outlier_rounds: int = 2
     outlier_chi2: float = CHI2_2DOF[0.999]
     readmit_chi2: float = CHI2_2DOF[0.99]
     fix_poses: bool = False
@@ -82,6 +88,8 @@ def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None):
             max_iterations=config.max_iterations,
             relative_error_tol=config.relative_error_tol,
             absolute_error_tol=config.absolute_error_tol,
+            lambda_schedule=config.lambda_schedule,
+            diagonal_damping=config.diagonal_damping,
         ),
         on_iteration=on_iteration,
         frozen=frozen,
@@ -124,11 +132,15 @@ def run_batch(
     initial: gtsam.Values,
     config: BatchConfig = BatchConfig(),  # noqa: B008 - frozen dataclass
     on_iteration: Callable[[gtsam.Values], None] | None = None,
+    after_first_round: Callable[[gtsam.Values], gtsam.Values] | None = None,
 ) -> BatchResult:
     """Optimise the builder's active graph from ``initial`` (see the module docstring).
 
     ``on_iteration(values)``, when given, is called with the estimate after every
     Levenberg–Marquardt iteration of every outlier round (for recordings).
+    ``after_first_round(estimate)``, when given, runs after the first round's gate and
+    returns the values of new landmarks (e.g. the last triangulation attempts at the
+    converged poses, :meth:`GraphBuilder.initialise_remaining`); they join the next round.
     """
     start = time.perf_counter()
     costs: list[float] = []
@@ -155,7 +167,14 @@ def run_batch(
             break
         r, a, d = _gate(builder, estimate, config)
         removed, readmitted, demoted = removed + r, readmitted + a, demoted + d
-        if r == 0 and a == 0:
+        added = 0
+        if round_index == 0 and after_first_round is not None:
+            new_values = after_first_round(estimate)
+            added = new_values.size()
+            if added:
+                estimate = gtsam.Values(estimate)
+                estimate.insert(new_values)
+        if r == 0 and a == 0 and added == 0:
             break
     result = BatchResult(
         estimate=estimate,

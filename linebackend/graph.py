@@ -201,6 +201,13 @@ class GraphConfig:
     #: moment it reaches the gate admits it at its least certain (measured, noise-free
     #: corridor: margin 1 gave ATE 0.78 m, growth retries alone 2.6 mm).
     information_retry_margin: float = 0.7
+    #: A track whose last attempt failed as ``uncertain`` or ``degenerate`` (its candidate
+    #: line is a fair solve) is retried on growth only when the predicted uncertainty of all
+    #: its views at that candidate passes the gates scaled by this factor (slack for the new
+    #: solve moving the line); blind retries, without the prediction, when it doubled since.
+    #: Measured, warehouse 360 frames: 1294 → ... attempts, 84 % of them repeated failures of
+    #: ``uncertain``/``degenerate`` tracks at 2.4–8 ms each; see docs/backend.md.
+    growth_retry_slack: float = 1.25
     #: Segments farther than this outside the image (px) are skipped and counted.
     max_outside_px: float = 50.0
     #: A pending track gets a line-only estimate in the map (flagged weak when over the gates)
@@ -394,9 +401,17 @@ class GraphBuilder:
             max_direction_sigma_deg=margin * self._triangulation.max_direction_sigma_deg,
             max_position_sigma_ratio=margin * self._triangulation.max_position_sigma_ratio,
         )
+        slack = config.growth_retry_slack
+        self._growth_gates = dataclasses.replace(
+            self._triangulation,
+            max_direction_sigma_deg=slack * self._triangulation.max_direction_sigma_deg,
+            max_position_sigma_ratio=slack * self._triangulation.max_position_sigma_ratio,
+        )
         self.records: list[FactorRecord] = []
         self.tracks = TrackBook()
         self._line_records: dict[int, list[int]] = {}  # line id -> its records (any state)
+        self._frame_line_records: dict[int, list[int]] = {}  # frame -> its line records
+        self._frame_tracks: dict[int, list[int]] = {}  # frame -> the track ids it observes
         self._last_seen: dict[int, list[Track]] = {}  # frame -> pending tracks observed there
         self._ended_views: dict[int, int] = {}
         self.frames: list[int] = []
@@ -422,6 +437,8 @@ class GraphBuilder:
         index = len(self.records) - 1
         if record.line_id >= 0:
             self._line_records.setdefault(record.line_id, []).append(index)
+            if record.kind is FactorKind.LINE:
+                self._frame_line_records.setdefault(record.frame, []).append(index)
         return index
 
     def _pose(self, frame: int, estimate: gtsam.Values | None) -> gtsam.Pose3:
@@ -580,6 +597,7 @@ class GraphBuilder:
             _, obs = self.tracks.observe(track_id, f, row, segment)
             by_track.setdefault(track_id, []).append(obs)
         touched: list[Track] = []
+        self._frame_tracks[f] = list(by_track)
         for track_id, observations in by_track.items():
             track = self.tracks[track_id]
             if len(observations) > 1:
@@ -652,8 +670,13 @@ class GraphBuilder:
         n = len(track)
         if track.distinct_frames() < self._triangulation.min_views:
             return False
-        if track.last_attempt_views == 0 or n >= track.last_attempt_views + max(
-                1, math.ceil(self.config.retry_growth * track.last_attempt_views)):
+        last = track.last_attempt_views
+        if last == 0:
+            return True
+        grown = n >= last + max(1, math.ceil(self.config.retry_growth * last))
+        determined = track.candidate is not None and track.reason in (
+            TrackReason.UNCERTAIN, TrackReason.DEGENERATE)
+        if grown and (not determined or n >= 2 * last):
             return True
         if track.candidate is None:
             return False
@@ -669,7 +692,9 @@ class GraphBuilder:
             return False
         u = line_uncertainty(self.K, R[fits], t[fits], segments[fits], d, m,
                              self._triangulation.pixel_sigma)
-        return uncertainty_status(u, self._retry_gates) is TriangulationStatus.OK
+        if uncertainty_status(u, self._retry_gates) is TriangulationStatus.OK:
+            return True
+        return grown and uncertainty_status(u, self._growth_gates) is TriangulationStatus.OK
 
     def _ended_tracks(self) -> list[Track]:
         """Return the pending tracks that ended now (opt-in), to be tried once more.
@@ -900,22 +925,57 @@ class GraphBuilder:
             )
         )
 
-    def active_line_observations(self) -> list[tuple[int, int, int]]:
-        """``(line_id, obs, record)`` of every active line factor."""
+    def active_line_observations(
+        self, lines: Iterable[int] | None = None, frames: Iterable[int] | None = None,
+    ) -> list[tuple[int, int, int]]:
+        """``(line_id, obs, record)`` of every active line factor.
+
+        With ``lines`` and/or ``frames``: only the factors on one of those lines or poses
+        (each once, in record order) — a gate of what moved costs what moved, not the log.
+        """
+        if lines is None and frames is None:
+            indices: Iterable[int] = range(len(self.records))
+        else:
+            chosen: set[int] = set()
+            for j in lines or ():
+                chosen.update(self._line_records.get(j, ()))
+            for f in frames or ():
+                chosen.update(self._frame_line_records.get(f, ()))
+            indices = sorted(chosen)
+        records = self.records
         return [
             (r.line_id, r.observation, i)
-            for i, r in enumerate(self.records)
-            if r.active and r.kind is FactorKind.LINE
+            for i in indices
+            if (r := records[i]).active and r.kind is FactorKind.LINE
         ]
 
-    def excluded_observations(self) -> list[tuple[int, int]]:
-        """``(line_id, obs)`` of the landmarks' rejected, removed and duplicate observations."""
-        return [
-            (j, obs)
-            for j in self.tracks.landmarks()
-            for obs, state in enumerate(self.tracks[j].states)
-            if state in EXCLUDED_STATES
-        ]
+    def excluded_observations(
+        self, lines: Iterable[int] | None = None, frames: Iterable[int] | None = None,
+    ) -> list[tuple[int, int]]:
+        """``(line_id, obs)`` of the landmarks' rejected, removed and duplicate observations.
+
+        With ``lines`` and/or ``frames``: only those of these landmarks or seen in these frames.
+        """
+        landmarks = self.tracks.landmarks()
+        if lines is None and frames is None:
+            return [
+                (j, obs)
+                for j in landmarks
+                for obs, state in enumerate(self.tracks[j].states)
+                if state in EXCLUDED_STATES
+            ]
+        line_set = set(lines or ())
+        frame_set = set(frames or ())
+        near = line_set.union(*(self._frame_tracks.get(f, ()) for f in frame_set))
+        pairs = []
+        for j in landmarks:
+            if j not in near:
+                continue
+            track = self.tracks[j]
+            whole = j in line_set
+            pairs.extend((j, obs) for obs, state in enumerate(track.states)
+                         if state in EXCLUDED_STATES and (whole or track.frames[obs] in frame_set))
+        return pairs
 
     def remove_observation(self, record_index: int) -> None:
         """Remove an active observation (the gate): its factor is deactivated (state REMOVED)."""

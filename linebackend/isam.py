@@ -97,6 +97,15 @@ class IsamConfig:
     full_gate_every: int = 10
     final_relinearizations: int = 30
     final_relative_tol: float = 1e-5
+    #: LM stops when an accepted step lowers the cost (½ χ²) by less than this: the estimate
+    #: is then within about √(2 × tol) of the optimum in the posterior's own (Mahalanobis)
+    #: metric, far inside every line's and pose's uncertainty. (Measured, warehouse 360
+    #: frames: the relative tolerance alone let LM crawl 30 iterations for a cost change of
+    #: 0.3 %, the χ² of 18 in ~12 k residuals.)
+    final_absolute_tol: float = 1.0
+    #: λ schedule of the final LM (see :class:`LMParams`): Nielsen's does not alternate
+    #: between rejected undamped and accepted damped steps (measured: half the solves).
+    final_lambda_schedule: str = "nielsen"
     final_gauss_newton_steps: int = 3
     final_diagonal_damping: bool = True
     final_gate_rounds: int = 2
@@ -159,8 +168,49 @@ def new_isam2(params: gtsam.ISAM2Params) -> tuple[gtsam.ISAM2, gtsam.Values]:
     return isam, isam.getLinearizationPoint()
 
 
+class _EstimateReader:
+    """Read access to an ISAM2's current estimate one variable at a time.
+
+    ``ISAM2.calculateEstimate()`` copies every variable (measured: 26 ms per frame at 1440
+    frames, growing with the log); a frame step reads only the variables near the frame. The
+    methods are those of ``gtsam.Values`` the builder and the gate use; values are cached, so
+    a reader is valid until the next update.
+    """
+
+    __slots__ = ("_isam", "_cache")
+
+    def __init__(self, isam: gtsam.ISAM2) -> None:
+        self._isam = isam
+        self._cache: dict[int, object] = {}
+
+    def exists(self, key: int) -> bool:
+        return self._isam.valueExists(key)
+
+    def atPose3(self, key: int) -> gtsam.Pose3:  # noqa: N802 - the gtsam.Values name
+        value = self._cache.get(key)
+        if value is None:
+            value = self._cache[key] = self._isam.calculateEstimatePose3(key)
+        return value
+
+    def atRot3(self, key: int) -> gtsam.Rot3:  # noqa: N802
+        value = self._cache.get(key)
+        if value is None:
+            value = self._cache[key] = self._isam.calculateEstimateRot3(key)
+        return value
+
+    def atRot2(self, key: int) -> gtsam.Rot2:  # noqa: N802
+        value = self._cache.get(key)
+        if value is None:
+            value = self._cache[key] = self._isam.calculateEstimateRot2(key)
+        return value
+
+
 class IsamRunner:
-    """Runs iSAM2 frame by frame over the increments of a :class:`GraphBuilder`."""
+    """Runs iSAM2 frame by frame over the increments of a :class:`GraphBuilder`.
+
+    :attr:`estimate` is the current estimate as a ``gtsam.Values`` (made from iSAM2 when first
+    read after an update); the frame steps read single variables instead (:class:`_EstimateReader`).
+    """
 
     def __init__(self, builder: GraphBuilder, config: IsamConfig = IsamConfig()) -> None:  # noqa: B008
         self.builder = builder
@@ -173,7 +223,8 @@ class IsamRunner:
             self.online_outlier_chi2 = config.outlier_chi2
         else:
             self.online_outlier_chi2 = ONLINE_GATE_FACTOR * config.outlier_chi2
-        self.estimate = gtsam.Values()
+        self._estimate: gtsam.Values | None = gtsam.Values()
+        self._reader: _EstimateReader | None = None
         self.updates: list[UpdateStats] = []
         self.outliers_removed = 0
         self.readmitted = 0
@@ -183,15 +234,40 @@ class IsamRunner:
         self.warnings: list[str] = []
         self._pending_removals: list[int] = []
         self._frames_done = 0
+        #: the estimate at the last online full gate, and the landmarks that lost an
+        #: observation to a gate since (see :meth:`_gate_moved`)
+        self._gated_estimate = gtsam.Values()
+        self._lines_removed_from: set[int] = set()
         #: Gauss–Newton steps (full relinearisations) run by :meth:`finish`.
         self.final_iterations = 0
+
+    @property
+    def estimate(self) -> gtsam.Values:
+        """The current estimate (all variables)."""
+        if self._estimate is None:
+            self._estimate = self.isam.calculateEstimate()
+        return self._estimate
+
+    @estimate.setter
+    def estimate(self, values: gtsam.Values) -> None:
+        self._estimate = values
+        self._reader = None
+
+    def _estimate_changed(self) -> None:
+        """After an update: the estimate is iSAM2's, read lazily."""
+        self._estimate = None
+        self._reader = _EstimateReader(self.isam)
+
+    def _view(self):
+        """Return the estimate for reading a few variables: the Values if made, else a reader."""
+        return self._estimate if self._estimate is not None else self._reader
 
     # -- the per-frame step ------------------------------------------------------------------------
 
     def step(self, frame: Frame) -> UpdateStats:
         """Process one frame; returns its timing."""
         start = time.perf_counter()
-        increment = self.builder.add_frame(frame, self.estimate)
+        increment = self.builder.add_frame(frame, self._view())
         graph = increment.graph(self.builder)
         removals = self._pending_removals
         self._pending_removals = []
@@ -202,16 +278,15 @@ class IsamRunner:
         )
         update_seconds = time.perf_counter() - t0
         linearisations = self.builder.batch.linearisations - linearisations
-        self.estimate = self.isam.calculateEstimate()
+        self._estimate_changed()
         self._frames_done += 1
         if self.config.outlier_gate:
             full = self._frames_done % self.config.full_gate_every == 0
-            self._gate(
-                None if full else increment.records,
-                readmit=full,
-                threshold=self.online_outlier_chi2,
-            )
-        variables = self.estimate.size()
+            if full:
+                self._gate_moved()
+            else:
+                self._gate(increment.records, readmit=False, threshold=self.online_outlier_chi2)
+        variables = self.isam.getLinearizationPoint().size()  # a reference: no copy
         relinearized = result.getVariablesRelinearized() if result is not None else variables
         reeliminated = result.getVariablesReeliminated() if result is not None else variables
         batch_reorder = bool(result.getBatchReorderTriggered()) if result is not None else True
@@ -265,6 +340,23 @@ class IsamRunner:
             if not added and self.outliers_removed == removed and self.readmitted == readmitted:
                 break
 
+    def hand_over(self) -> gtsam.Values:
+        """End the online pass for a batch refinement instead of :meth:`finish`; the estimate.
+
+        The batch (:func:`linebackend.batch.run_batch`) converges and gates the whole graph
+        itself, so the convergence rounds of :meth:`finish` would only be done twice; here
+        only the queued readmissions and the forgiveness of the online gate's removals (as in
+        :meth:`finish`). The last triangulation attempts are the batch's to make, at its
+        converged poses (:meth:`GraphBuilder.initialise_remaining`).
+        """
+        self._readmit_queued()
+        self._pending_removals = []
+        self.estimate = self.isam.calculateEstimate()
+        if self.config.outlier_gate and self.online_outlier_chi2 > self.config.outlier_chi2:
+            self._readmit_fitting(self.online_outlier_chi2)
+            self._readmit_queued()
+        return self.estimate
+
     def _initialise_remaining(self) -> bool:
         """Last triangulation attempts, at the converged poses; whether a landmark was added."""
         increment = self.builder.initialise_remaining(self.estimate)
@@ -291,8 +383,9 @@ class IsamRunner:
         params = LMParams(
             max_iterations=self.config.final_relinearizations,
             relative_error_tol=self.config.final_relative_tol,
-            absolute_error_tol=0.0,
+            absolute_error_tol=self.config.final_absolute_tol,
             diagonal_damping=self.config.final_diagonal_damping,
+            lambda_schedule=self.config.final_lambda_schedule,
         )
         try:
             lm = levenberg_marquardt(graph, values, params, frozen=self.builder.batch.frozen)
@@ -434,7 +527,49 @@ class IsamRunner:
 
     # -- outlier gate ---------------------------------------------------------------
 
-    def _gate(self, records: list[int] | None, readmit: bool, threshold: float) -> None:
+    def _moved_since_full_gate(self) -> tuple[set[int], set[int]]:
+        """Frames and lines whose estimate changed since the last online full gate.
+
+        iSAM2 back-substitutes only where the change exceeds its wildfire threshold, so the
+        variables of the untouched parts of the Bayes tree keep their exact values; their
+        factors' χ² are those of the last full gate.
+        """
+        previous, current = self._gated_estimate, self.estimate
+        frames: set[int] = set()
+        lines: set[int] = set()
+        x, u, w = ord("x"), ord("u"), ord("w")
+        for key in current.keys():
+            symbol = gtsam.Symbol(key)
+            kind = symbol.chr()
+            if kind == x:
+                if not (previous.exists(key) and previous.atPose3(key).equals(
+                        current.atPose3(key), 0.0)):
+                    frames.add(int(symbol.index()))
+            elif kind == u:
+                if not (previous.exists(key) and previous.atRot3(key).equals(
+                        current.atRot3(key), 0.0)):
+                    lines.add(int(symbol.index()))
+            elif kind == w and not (previous.exists(key) and previous.atRot2(key).equals(
+                    current.atRot2(key), 0.0)):
+                lines.add(int(symbol.index()))
+        return frames, lines
+
+    def _gate_moved(self) -> None:
+        """Run the online full gate (every ``full_gate_every`` frames) where things moved.
+
+        The factors on variables that moved since the last one (all others have the χ² they
+        passed with), and the readmission of excluded observations there and of the landmarks
+        that lost one since.
+        """
+        frames, lines = self._moved_since_full_gate()
+        lines |= self._lines_removed_from
+        self._lines_removed_from = set()
+        self._gate(None, readmit=True, threshold=self.online_outlier_chi2,
+                   near=(lines, frames))
+        self._gated_estimate = self.estimate
+
+    def _gate(self, records: list[int] | None, readmit: bool, threshold: float,
+              near: tuple[set[int], set[int]] | None = None) -> None:
         """χ² gate (remove above ``threshold``) over the line factors in ``records`` (all: None).
 
         A landmark left with fewer than ``min_views`` active observations goes back to pending
@@ -444,7 +579,8 @@ class IsamRunner:
         """
         builder = self.builder
         if records is None:
-            candidates = builder.active_line_observations()
+            candidates = (builder.active_line_observations() if near is None
+                          else builder.active_line_observations(*near))
         else:
             candidates = [
                 (builder.records[i].line_id, builder.records[i].observation, i)
@@ -452,10 +588,12 @@ class IsamRunner:
                 if builder.records[i].line_id >= 0 and builder.records[i].observation >= 0
                 and builder.records[i].active
             ]
-        candidates = [c for c in candidates if self.estimate.exists(line_u_key(c[0]))]
+        estimate = self._view()
+        present = {j: estimate.exists(line_u_key(j)) for j in {c[0] for c in candidates}}
+        candidates = [c for c in candidates if present[c[0]]]
         demoted = False
         if candidates:
-            chi2 = builder.whitened_chi2([(j, o) for j, o, _ in candidates], self.estimate)
+            chi2 = builder.whitened_chi2([(j, o) for j, o, _ in candidates], estimate)
             touched = set()
             for (line_id, _obs, index), value in zip(candidates, chi2, strict=True):
                 if value > threshold:
@@ -465,6 +603,7 @@ class IsamRunner:
                         self._pending_removals.append(slot)
                     self.outliers_removed += 1
                     touched.add(line_id)
+            self._lines_removed_from |= touched
             need = builder.config.triangulation.min_views
             for line_id in touched:
                 if builder.tracks[line_id].active_count() < need:
@@ -473,20 +612,24 @@ class IsamRunner:
         if demoted:
             self._flush_removals()
         if readmit:
-            self._readmit_fitting()
+            self._readmit_fitting(near=near)
 
-    def _readmit_fitting(self, threshold: float | None = None) -> None:
+    def _readmit_fitting(self, threshold: float | None = None,
+                         near: tuple[set[int], set[int]] | None = None) -> None:
         """Queue the excluded observations of landmarks whose χ² is below ``threshold``.
 
-        Default ``readmit_chi2``.
+        Default ``readmit_chi2``; with ``near`` (lines, frames) only the observations there.
         """
         threshold = self.config.readmit_chi2 if threshold is None else threshold
         builder = self.builder
-        pairs = [(j, o) for j, o in builder.excluded_observations()
-                 if self.estimate.exists(line_u_key(j))]
+        excluded = (builder.excluded_observations() if near is None
+                    else builder.excluded_observations(*near))
+        estimate = self._view()
+        present = {j: estimate.exists(line_u_key(j)) for j in {j for j, _ in excluded}}
+        pairs = [(j, o) for j, o in excluded if present[j]]
         if not pairs:
             return
-        chi2 = builder.whitened_chi2(pairs, self.estimate)
+        chi2 = builder.whitened_chi2(pairs, estimate)
         for (line_id, obs), value in zip(pairs, chi2, strict=True):
             if value < threshold:
                 builder.queue_readmission(line_id, obs)
@@ -508,7 +651,7 @@ class IsamRunner:
         if not removals:
             return
         self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], removals, [])
-        self.estimate = self.isam.calculateEstimate()
+        self._estimate_changed()
 
     # -- summaries ------------------------------------------------------------------
 

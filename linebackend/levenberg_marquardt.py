@@ -43,6 +43,13 @@ class LMParams:
     diagonal_damping: bool = False
     min_diagonal: float = 1e-6
     max_diagonal: float = 1e32
+    #: "fixed": GTSAM's schedule (λ ÷ or × ``lambda_factor``); "nielsen": λ × max(1/3,
+    #: 1 − (2ρ − 1)³) after an accepted step of gain ratio ρ, × ν (ν = 2, doubling while steps
+    #: fail) after a rejected one (Madsen, Nielsen & Tingleff, *Methods for non-linear least
+    #: squares problems*, 2004, §3.2) — no alternation between a rejected near-Gauss–Newton
+    #: step and an accepted damped one when one direction is strongly non-linear.
+    lambda_schedule: str = "fixed"
+    lambda_lower_bound: float = 1e-12
 
 
 @dataclass
@@ -55,6 +62,8 @@ class LMResult:
     costs: list[float] = field(default_factory=list)
     #: Why it stopped: "converged", "max_iterations" or "lambda_upper_bound".
     stop: str = "converged"
+    #: Damped linear systems solved (accepted and rejected trial steps).
+    solves: int = 0
 
 
 def is_indeterminant(exc: BaseException) -> bool:
@@ -67,23 +76,23 @@ def _damping_diagonals(
     linear: gtsam.GaussianFactorGraph, keys: list[int], zero: gtsam.VectorValues,
     params: LMParams,
 ) -> list[tuple[int, np.ndarray]]:
-    """Per variable the diagonal ``D`` of the damping term (identity or clamped diag(JᵀJ))."""
+    """Per variable the diagonal ``D`` of the damping term (identity or clamped diag(JᵀJ)).
+
+    diag(JᵀJ) is the column sums of the squared whitened Jacobian, read in one call from
+    ``sparseJacobian_`` (triplets [row, column, value], 1-based, columns in sorted key order,
+    each key's block as wide as its dimension, the right-hand side as the last column).
+    """
+    dims = {key: zero.at(key).shape[0] for key in keys}
     if not params.diagonal_damping:
-        return [(key, np.ones(zero.at(key).shape[0])) for key in keys]
-    diagonal = {key: np.zeros(zero.at(key).shape[0]) for key in keys}
-    for i in range(linear.size()):
-        factor = linear.at(i)
-        if factor is None:
-            continue
-        a = factor.jacobian()[0]  # whitened; any GaussianFactor
-        squared = np.einsum("ij,ij->j", a, a)
-        column = 0
-        for key in factor.keys():
-            dim = diagonal[key].shape[0]
-            diagonal[key] += squared[column:column + dim]
-            column += dim
-    return [(key, np.clip(d, params.min_diagonal, params.max_diagonal))
-            for key, d in diagonal.items()]
+        return [(key, np.ones(dims[key])) for key in keys]
+    triplets = linear.sparseJacobian_()
+    ordered = sorted(linear.keys())
+    starts = np.cumsum([0] + [dims[key] for key in ordered])
+    columns = triplets[1].astype(np.int64) - 1
+    squares = np.bincount(columns, weights=triplets[2] ** 2, minlength=int(starts[-1]) + 1)
+    diagonal = {key: squares[starts[i]:starts[i + 1]] for i, key in enumerate(ordered)}
+    return [(key, np.clip(diagonal.get(key, np.zeros(dims[key])), params.min_diagonal,
+                          params.max_diagonal)) for key in keys]
 
 
 def _not_frozen(values: gtsam.Values) -> AbstractContextManager:  # noqa: ARG001
@@ -116,7 +125,11 @@ def levenberg_marquardt(
     result = LMResult(values=values, iterations=0, error=error)
     if graph.size() == 0 or error <= 0.0:
         return result
+    if params.lambda_schedule not in ("fixed", "nielsen"):
+        raise ValueError(f"unknown lambda_schedule {params.lambda_schedule!r}")
+    nielsen = params.lambda_schedule == "nielsen"
     lam = params.lambda_initial
+    nu = 2.0
     keys = list(values.keys())
     start_zero = values.zeroVectors()
     units = {dim: gtsam.noiseModel.Unit.Create(dim)
@@ -135,6 +148,7 @@ def levenberg_marquardt(
             root_lambda = np.sqrt(lam)
             for key, root_d, zeros, unit in damping:
                 damped.add(gtsam.JacobianFactor(key, np.diag(root_lambda * root_d), zeros, unit))
+            result.solves += 1
             try:
                 delta = damped.optimize()
             except RuntimeError as exc:
@@ -149,9 +163,18 @@ def levenberg_marquardt(
                 fidelity = actual / predicted if predicted > 0.0 else (1.0 if actual >= 0 else -1)
                 good = actual >= 0.0 and fidelity >= params.min_model_fidelity
                 if np.isfinite(new_error) and good:
-                    lam = lam / params.lambda_factor
+                    if nielsen:
+                        lam = max(params.lambda_lower_bound,
+                                  lam * max(1.0 / 3.0, 1.0 - (2.0 * fidelity - 1.0) ** 3))
+                        nu = 2.0
+                    else:
+                        lam = lam / params.lambda_factor
                     break
-            lam *= params.lambda_factor
+            if nielsen:
+                lam *= nu
+                nu *= 2.0
+            else:
+                lam *= params.lambda_factor
             if lam >= params.lambda_upper_bound:
                 result.stop = "lambda_upper_bound"
                 result.values, result.error = values, error

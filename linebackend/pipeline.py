@@ -367,7 +367,10 @@ def refine_frames(
             runner.step(frame)
             if progress is not None:
                 progress(count, total)
-        runner.finish()
+        if mode is Mode.BATCH:
+            runner.hand_over()  # the batch converges and gates (no double convergence)
+        else:
+            runner.finish()
         estimate = runner.estimate
         update_seconds = [u.update_seconds for u in runner.updates]
         outliers, readmitted, dropped = (
@@ -398,7 +401,11 @@ def refine_frames(
                 iteration_maps.append(_line_map(builder, values, {}, {}, {}, False))
         else:
             on_iteration = None
-        result = run_batch(builder, estimate, batch_config, on_iteration)
+        after_first_round = None
+        if use_isam:
+            def after_first_round(converged: gtsam.Values) -> gtsam.Values:
+                return builder.initialise_remaining(converged).values
+        result = run_batch(builder, estimate, batch_config, on_iteration, after_first_round)
         estimate = result.estimate
         costs = result.iteration_costs
         lm_iterations = result.iterations

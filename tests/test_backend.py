@@ -296,7 +296,10 @@ def test_full_relinearisation_means_every_line_factor_was_linearised():
     batch_steps = 0
     for frame in log.frames:
         before = len(builder.records)
+        demoted = runner.landmarks_demoted
         stats = runner.step(frame)  # the gate's removals reach the ISAM2 at the next update
+        if runner.landmarks_demoted != demoted:
+            continue  # a demotion's factors left the ISAM2 at once, after the update
         in_isam = runner.isam.getFactorsUnsafe()
         lines = sum(1 for i in range(in_isam.size())
                     if in_isam.exists(i) and isinstance(in_isam.at(i), gtsam.CustomFactor))

@@ -108,3 +108,49 @@ def test_empty_graph_and_zero_cost_return_the_start():
     initial.insert(gtsam.symbol("x", 0), gtsam.Pose3())
     result = levenberg_marquardt(gtsam.NonlinearFactorGraph(), initial)
     assert result.iterations == 0 and result.values is initial
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_nielsen_schedule_reaches_gtsams_optimum(seed):
+    """The Nielsen λ schedule: the same optimum as GTSAM's LM, costs never increase."""
+    graph, initial = bundle_problem(seed)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(0.0)
+    their_values = gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+    ours = levenberg_marquardt(graph, initial, LMParams(
+        relative_error_tol=1e-10, absolute_error_tol=0.0, diagonal_damping=True,
+        lambda_schedule="nielsen"))
+    assert ours.stop == "converged"
+    assert ours.error == pytest.approx(graph.error(their_values), rel=1e-7)
+    assert all(b <= a for a, b in zip(ours.costs, ours.costs[1:]))
+    assert ours.solves >= ours.iterations
+
+
+def test_nielsen_schedule_does_not_alternate_on_a_strongly_nonlinear_direction():
+    """A direction where the undamped step overshoots: GTSAM's schedule rejects it at every
+    other solve (λ ÷ 10 after each success), Nielsen's keeps λ where steps succeed."""
+    key = gtsam.symbol("p", 0)
+
+    def evaluate(this, values, H):  # noqa: ARG001 - a steep, curved valley (Rosenbrock)
+        x, y = values.atPoint2(key)
+        if H is not None:
+            H[0] = np.array([[-20.0 * x, 10.0], [-1.0, 0.0]])
+        return np.array([10.0 * (y - x * x), 1.0 - x])
+
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2), [key], evaluate))
+    initial = gtsam.Values()
+    initial.insert(key, np.array([-1.2, 1.0]))
+    runs = {schedule: levenberg_marquardt(graph, initial, LMParams(
+        max_iterations=500, relative_error_tol=1e-14, absolute_error_tol=1e-20,
+        lambda_schedule=schedule)) for schedule in ("fixed", "nielsen")}
+    for run in runs.values():
+        np.testing.assert_allclose(run.values.atPoint2(key), [1.0, 1.0], atol=1e-4)
+    assert runs["nielsen"].solves < runs["fixed"].solves
+
+
+def test_unknown_lambda_schedule_is_an_error():
+    graph, initial = bundle_problem(0)
+    with pytest.raises(ValueError, match="lambda_schedule"):
+        levenberg_marquardt(graph, initial, LMParams(lambda_schedule="nope"))
