@@ -63,6 +63,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import time
 import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -425,6 +426,11 @@ class GraphBuilder:
         self.unassociated_segments = 0
         self.segments_outside_image = 0
         self.duplicate_segments = 0
+        #: Time (s) and count of the triangulation attempts, and of the information checks
+        #: deciding on retries (:meth:`_ready`), for the per-stage timing of a run.
+        self.triangulation_seconds = 0.0
+        self.triangulation_attempts = 0
+        self.retry_check_seconds = 0.0
         self._readmit: list[tuple[int, int]] = []
         # pose matrices by frame, valid for one estimate object (iSAM2 makes a new one per step)
         self._pose_cache_owner: object = object()
@@ -683,6 +689,14 @@ class GraphBuilder:
         step = max(2, math.ceil(self.config.information_check_growth * track.last_check_views))
         if n < track.last_check_views + step:
             return False
+        start = time.perf_counter()
+        try:
+            return self._information_passes(track, n, grown, estimate, current)
+        finally:
+            self.retry_check_seconds += time.perf_counter() - start
+
+    def _information_passes(self, track: Track, n: int, grown: bool, estimate, current) -> bool:
+        """Whether the predicted uncertainty of all views at the candidate passes (see _ready)."""
         self.tracks.checked(track, n)
         R, t, segments = self.views(track, range(n), estimate, current)  # noqa: N806
         d, m = track.candidate
@@ -826,6 +840,14 @@ class GraphBuilder:
         values: gtsam.Values,
         gates: TriangulationConfig | None = None,
     ) -> list[int]:
+        start = time.perf_counter()
+        try:
+            return self._attempt(track, current_frame, current, estimate, values, gates)
+        finally:
+            self.triangulation_seconds += time.perf_counter() - start
+            self.triangulation_attempts += 1
+
+    def _attempt(self, track, current_frame, current, estimate, values, gates) -> list[int]:
         n = len(track)
         self.tracks.attempted(track, n)
         gates = self._triangulation if gates is None else gates
@@ -880,30 +902,21 @@ class GraphBuilder:
         if not pairs:
             return np.zeros(0)
         n = len(pairs)
-        R = np.empty((n, 3, 3))
-        t = np.empty((n, 3))
-        U = np.empty((n, 3, 3))
-        w = np.empty((n, 2))
-        segments = np.empty((n, 4))
-        pose_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        line_cache: dict[int, tuple[np.ndarray, tuple[float, float]]] = {}
-        for k, (line_id, obs) in enumerate(pairs):
-            track = self.tracks[line_id]
-            f = track.frames[obs]
-            pose = pose_cache.get(f)
-            if pose is None:
-                matrix = estimate.atPose3(pose_key(f)).matrix()
-                pose = pose_cache[f] = (matrix[:3, :3], matrix[:3, 3])
-            line = line_cache.get(line_id)
-            if line is None:
-                W = estimate.atRot2(line_w_key(line_id))
-                line = line_cache[line_id] = (
-                    estimate.atRot3(line_u_key(line_id)).matrix(),
-                    (W.c(), W.s()),
-                )
-            R[k], t[k] = pose
-            U[k], w[k] = line
-            segments[k] = track.segments_px[obs]
+        # Python per pair only for the lookups; gtsam once per distinct pose and line.
+        tracks = self.tracks
+        frames = np.fromiter((tracks[j].frames[o] for j, o in pairs), dtype=np.int64, count=n)
+        segments = np.array([tracks[j].segments_px[o] for j, o in pairs], dtype=float)
+        line_ids = np.fromiter((j for j, _ in pairs), dtype=np.int64, count=n)
+        unique_frames, frame_index = np.unique(frames, return_inverse=True)
+        unique_lines, line_index = np.unique(line_ids, return_inverse=True)
+        poses = np.array([estimate.atPose3(pose_key(int(f))).matrix() for f in unique_frames])
+        rotations = np.array([estimate.atRot3(line_u_key(int(j))).matrix() for j in unique_lines])
+        angles = [estimate.atRot2(line_w_key(int(j))) for j in unique_lines]
+        cos_sin = np.array([(W.c(), W.s()) for W in angles])
+        R = poses[frame_index, :3, :3]  # noqa: N806
+        t = poses[frame_index, :3, 3]
+        U = rotations[line_index]  # noqa: N806
+        w = cos_sin[line_index]
         e, *_ = line_reprojection_errors(
             R,
             t,

@@ -9,12 +9,14 @@ one ``ISAM2.update`` adds it together with the factor removals decided at the pr
 Then the **online gate** removes only *gross* errors, ``|e|²/σ² > online_outlier_chi2`` (16 ×
 13.82: the estimate is not converged yet, and 10–22 % of correct observations exceed the strict
 threshold there), on the frame's new observations and, every :attr:`IsamConfig.full_gate_every`
-frames, on every observation, where excluded observations (removed, rejected, duplicates) whose
-χ² is below ``readmit_chi2`` (9.21) come back. The **strict gate** (``outlier_chi2`` = 13.82,
-the 99.9 % quantile with 2 degrees of freedom) runs in :meth:`IsamRunner.finish` on the
-converged estimate. A landmark left with fewer than ``min_views`` active observations goes
-**back to pending** (its factors leave iSAM2 at once, iSAM2 removes the unused variables) and is
-triangulated again when its track allows — never dropped for good.
+frames, on every observation whose variables moved since the last such gate (iSAM2 leaves the
+others exactly as they were, so their χ² are unchanged), where excluded observations (removed,
+rejected, duplicates) whose χ² is below ``readmit_chi2`` (9.21) come back. The **strict
+gate** (``outlier_chi2`` = 13.82, the 99.9 % quantile with 2 degrees of freedom) runs in
+:meth:`IsamRunner.finish` on the converged estimate. A landmark left with fewer than
+``min_views`` active observations goes **back to pending** (its factors leave iSAM2 at once,
+iSAM2 removes the unused variables) and is triangulated again when its track allows — never
+dropped for good.
 
 ``IndeterminantLinearSystemException`` (a ``RuntimeError`` "Indeterminate linear system ...
 near variable ... (Symbol: u12)") is prevented by the triangulation gates and, if it still
@@ -25,8 +27,10 @@ ISAM2 is rebuilt from all remaining active factors at the last estimate, so noth
 lost; repeated as often as needed.
 
 At the end (:meth:`IsamRunner.finish`) the removals are applied and the estimate is converged
-by Levenberg–Marquardt on the whole graph (then a few Gauss–Newton steps), because iSAM2 only
-relinearises variables whose update exceeds ``relinearize_threshold``; after the first
+by Levenberg–Marquardt on the whole graph (Nielsen's λ schedule, stopping when a step gains
+less than ``final_absolute_tol``), because iSAM2 only relinearises variables whose update
+exceeds ``relinearize_threshold``; it runs outside the ISAM2, which is left as the frame steps
+made it (:attr:`IsamRunner.estimate` is the result; no step after finish). After the first
 convergence the tracks that grew since their last attempt are triangulated once more at the
 converged poses (:meth:`~linebackend.graph.GraphBuilder.initialise_remaining`) and join the
 next round of convergence and gating.
@@ -106,7 +110,12 @@ class IsamConfig:
     #: λ schedule of the final LM (see :class:`LMParams`): Nielsen's does not alternate
     #: between rejected undamped and accepted damped steps (measured: half the solves).
     final_lambda_schedule: str = "nielsen"
-    final_gauss_newton_steps: int = 3
+    #: Undamped Gauss–Newton polishing steps after each final LM (each a fresh ISAM2 over the
+    #: whole graph). Off: with Nielsen's λ schedule they no longer gain anything (measured,
+    #: warehouse 360 frames: the first round's step left the cost unchanged, the later rounds'
+    #: raised it 3× and were rejected; 0.3–0.8 s each), and without them :meth:`finish`
+    #: rebuilds no ISAM2 at all.
+    final_gauss_newton_steps: int = 0
     final_diagonal_damping: bool = True
     final_gate_rounds: int = 2
     outlier_gate: bool = True
@@ -171,37 +180,47 @@ def new_isam2(params: gtsam.ISAM2Params) -> tuple[gtsam.ISAM2, gtsam.Values]:
 class _EstimateReader:
     """Read access to an ISAM2's current estimate one variable at a time.
 
-    ``ISAM2.calculateEstimate()`` copies every variable (measured: 26 ms per frame at 1440
-    frames, growing with the log); a frame step reads only the variables near the frame. The
-    methods are those of ``gtsam.Values`` the builder and the gate use; values are cached, so
-    a reader is valid until the next update.
+    ``ISAM2.calculateEstimate()`` makes every variable (measured: 26 ms per frame at 1440
+    frames, growing with the log), and the wrapper's ``calculateEstimatePose3(key)`` costs about
+    10 ns per variable *per call* (measured: 7, 34, 159 µs at 1k, 4k, 16k poses). A frame step
+    reads a few dozen variables: here the linearisation point (a reference, no copy) and one
+    copy of iSAM2's delta (about 0.2 µs per variable, once per step), each value retracted on
+    demand (iSAM2's estimate is ``theta.retract(delta)`` per variable). The methods are those
+    of ``gtsam.Values`` the builder and the gate use; a reader is valid until the next update.
     """
 
-    __slots__ = ("_isam", "_cache")
+    __slots__ = ("_isam", "_cache", "_theta", "_delta")
 
     def __init__(self, isam: gtsam.ISAM2) -> None:
         self._isam = isam
         self._cache: dict[int, object] = {}
+        self._theta = isam.getLinearizationPoint()
+        self._delta: gtsam.VectorValues | None = None
 
     def exists(self, key: int) -> bool:
-        return self._isam.valueExists(key)
+        return self._theta.exists(key)
+
+    def _step(self, key: int) -> np.ndarray:
+        if self._delta is None:
+            self._delta = self._isam.getDelta()
+        return self._delta.at(key)
 
     def atPose3(self, key: int) -> gtsam.Pose3:  # noqa: N802 - the gtsam.Values name
         value = self._cache.get(key)
         if value is None:
-            value = self._cache[key] = self._isam.calculateEstimatePose3(key)
+            value = self._cache[key] = self._theta.atPose3(key).retract(self._step(key))
         return value
 
     def atRot3(self, key: int) -> gtsam.Rot3:  # noqa: N802
         value = self._cache.get(key)
         if value is None:
-            value = self._cache[key] = self._isam.calculateEstimateRot3(key)
+            value = self._cache[key] = self._theta.atRot3(key).retract(self._step(key))
         return value
 
     def atRot2(self, key: int) -> gtsam.Rot2:  # noqa: N802
         value = self._cache.get(key)
         if value is None:
-            value = self._cache[key] = self._isam.calculateEstimateRot2(key)
+            value = self._cache[key] = self._theta.atRot2(key).retract(self._step(key))
         return value
 
 
@@ -238,6 +257,13 @@ class IsamRunner:
         #: observation to a gate since (see :meth:`_gate_moved`)
         self._gated_estimate = gtsam.Values()
         self._lines_removed_from: set[int] = set()
+        #: inside / after :meth:`finish` (which converges outside the ISAM2: ``isam`` is left
+        #: as the frame steps made it, :attr:`estimate` is the converged one)
+        self._finishing = False
+        self._finished = False
+        #: Time (s) of the χ² gates of the frame steps, and of :meth:`finish`.
+        self.gate_seconds = 0.0
+        self.finish_seconds = 0.0
         #: Gauss–Newton steps (full relinearisations) run by :meth:`finish`.
         self.final_iterations = 0
 
@@ -266,6 +292,8 @@ class IsamRunner:
 
     def step(self, frame: Frame) -> UpdateStats:
         """Process one frame; returns its timing."""
+        if self._finished:
+            raise RuntimeError("IsamRunner.step after finish(): the run is over")
         start = time.perf_counter()
         increment = self.builder.add_frame(frame, self._view())
         graph = increment.graph(self.builder)
@@ -281,11 +309,13 @@ class IsamRunner:
         self._estimate_changed()
         self._frames_done += 1
         if self.config.outlier_gate:
+            gate_start = time.perf_counter()
             full = self._frames_done % self.config.full_gate_every == 0
             if full:
                 self._gate_moved()
             else:
                 self._gate(increment.records, readmit=False, threshold=self.online_outlier_chi2)
+            self.gate_seconds += time.perf_counter() - gate_start
         variables = self.isam.getLinearizationPoint().size()  # a reference: no copy
         relinearized = result.getVariablesRelinearized() if result is not None else variables
         reeliminated = result.getVariablesReeliminated() if result is not None else variables
@@ -316,6 +346,16 @@ class IsamRunner:
         last triangulation attempts (:meth:`_initialise_remaining`); their new lines make a
         next round.
         """
+        start = time.perf_counter()
+        self._finishing = True
+        try:
+            self._finish()
+        finally:
+            self._finishing = False
+            self._finished = True
+            self.finish_seconds += time.perf_counter() - start
+
+    def _finish(self) -> None:
         self._readmit_queued()
         self._pending_removals = []  # the rebuilds hold exactly the active factors
         self.estimate = self.isam.calculateEstimate()
@@ -370,13 +410,16 @@ class IsamRunner:
         self.builder.apply_readmissions()
 
     def _converge(self) -> None:
-        """Levenberg–Marquardt on the whole active graph from the estimate, then a fresh ISAM2.
+        """Levenberg–Marquardt on the whole active graph from the estimate.
 
         iSAM2's own relinearisation (threshold, skip) leaves the estimate short of the optimum,
         and undamped Gauss–Newton steps on the whole graph can overshoot on weakly constrained
-        lines (measured: steps of 22 rad, cost up 10×); LM is damped. It stops at a relative
-        cost decrease below ``final_relative_tol`` or after ``final_relinearizations``
-        iterations; the ISAM2 is then rebuilt at the optimum so later updates continue there.
+        lines (measured: steps of 22 rad, cost up 10×); LM is damped (Nielsen's λ schedule).
+        It stops when an accepted step lowers the cost by less than ``final_absolute_tol`` or
+        ``final_relative_tol`` of it, or after ``final_relinearizations`` iterations. With
+        ``final_gauss_newton_steps`` > 0, undamped steps (a fresh ISAM2 each) polish the
+        optimum and the ISAM2 is rebuilt there; by default the ISAM2 is left as the frame
+        steps made it (the run is over: :attr:`estimate` is the result).
         """
         graph = self._active_graph()
         values = values_subset(self.estimate, graph.keyVector())
@@ -402,6 +445,8 @@ class IsamRunner:
         # (measured: the scale of the map, fixed by the odometry alone). A step that raises the
         # cost is not taken.
         self.estimate = optimum
+        if self.config.final_gauss_newton_steps <= 0:
+            return
         cost = float(graph.error(optimum))
         for _ in range(self.config.final_gauss_newton_steps):
             self._rebuild_recovering(self.estimate)
@@ -609,8 +654,10 @@ class IsamRunner:
                 if builder.tracks[line_id].active_count() < need:
                     self._demote(line_id, TrackReason.LOST_SUPPORT)
                     demoted = True
-        if demoted:
+        if demoted and not self._finishing:
             self._flush_removals()
+        elif demoted:  # in finish(): the next round's graph holds the active factors only
+            self._pending_removals = []
         if readmit:
             self._readmit_fitting(near=near)
 
@@ -654,6 +701,21 @@ class IsamRunner:
         self._estimate_changed()
 
     # -- summaries ------------------------------------------------------------------
+
+    def stage_seconds(self) -> dict[str, float]:
+        """Return where a run's time went (s).
+
+        The frame steps, their updates, triangulation attempts, retry checks and gates, and
+        the final convergence (:meth:`finish`).
+        """
+        return {
+            "steps_s": float(sum(u.step_seconds for u in self.updates)),
+            "updates_s": float(sum(u.update_seconds for u in self.updates)),
+            "triangulation_s": self.builder.triangulation_seconds,
+            "retry_checks_s": self.builder.retry_check_seconds,
+            "gates_s": self.gate_seconds,
+            "finish_s": self.finish_seconds,
+        }
 
     def latency_summary(self) -> dict[str, float]:
         """Median and 95th percentile of the update and step times (s)."""

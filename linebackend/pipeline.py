@@ -380,6 +380,7 @@ def refine_frames(
         )
         warnings_list.extend(runner.warnings)
         stage["isam2_s"] = time.perf_counter() - t0
+        stage.update({f"isam2_{k}": v for k, v in runner.stage_seconds().items()})
     else:
         for count, frame in enumerate(frames, start=1):
             increment = builder.add_frame(frame)

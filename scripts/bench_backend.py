@@ -1,5 +1,11 @@
-"""Benchmark of the backend: per-frame iSAM2 update latency of the line pipeline against the same
-graph topology built from GTSAM's C++ GenericProjectionFactorCal3_S2 (points), and batch time.
+"""Benchmark of the backend: the whole run and per-frame iSAM2 update latency of the line pipeline
+against the same graph topology built from GTSAM's C++ GenericProjectionFactorCal3_S2 (points).
+
+Whole run: the line run's frame steps plus its final convergence (``IsamRunner.finish``) against
+the point mirror's updates plus its final ``calculateEstimate``, with the line run's stages
+(``IsamRunner.stage_seconds``: updates, triangulation attempts, retry checks, gates, finish);
+then, separately, the whole ``refine`` (map included) in iSAM2 and batch mode on the same log.
+(For whole processes on logs on disk, point pipeline included: ``scripts/bench_scale.py``.)
 
 Usage: python scripts/bench_backend.py [--scene room] [--frames 150] [--seed 0] [--floor] [--json]
 
@@ -204,6 +210,14 @@ def main() -> None:
         for update in updates[mirrored:]:
             mirror(*update)
         mirrored = len(updates)
+    # -- the end of the run: the line run's final convergence, the mirror's final estimate
+    t_finish = time.perf_counter()
+    runner.finish()
+    line_finish = time.perf_counter() - t_finish
+    t_estimate = time.perf_counter()
+    mirrors["point"].isam.calculateEstimate()
+    point_estimate = time.perf_counter() - t_estimate
+    stages = runner.stage_seconds()
     line_update = [u.update_seconds for u in runner.updates]
     line_step = [u.step_seconds for u in runner.updates]
     line_full = sum(u.full_relinearisation for u in runner.updates)
@@ -212,13 +226,31 @@ def main() -> None:
     point = mirrors["point"]
     point_update = point.seconds
 
-    # -- batch
+    # -- the whole refine (what a user waits for: steps, final convergence, the map), iSAM2
+    # and batch mode, from the same in-memory log
+    t1 = time.perf_counter()
+    whole = refine_log(log.header, log.frames, mode=Mode.ISAM2)
+    whole_isam2 = time.perf_counter() - t1
     t2 = time.perf_counter()
     batch = refine_log(log.header, log.frames, mode=Mode.BATCH)
     batch_total = time.perf_counter() - t2
+    point_whole = float(np.sum(point_update)) + point_estimate
+    line_whole = stages["steps_s"] + line_finish
 
     report = {
         "scene": args.scene, "frames": args.frames, "visible_lines_per_frame": visible,
+        # whole run of the mirrored pipelines: line steps + finish() vs point updates + estimate
+        "line_run_s (steps + finish)": line_whole,
+        "point_run_s (updates + calculateEstimate)": point_whole,
+        "run_ratio_line_over_point": line_whole / point_whole,
+        "line_stages_s": {**{k: round(v, 3) for k, v in stages.items()},
+                          "finish_s": round(line_finish, 3),
+                          "other_step_s": round(stages["steps_s"] - stages["updates_s"]
+                                                - stages["triangulation_s"]
+                                                - stages["retry_checks_s"]
+                                                - stages["gates_s"], 3)},
+        "refine_isam2_whole_s (incl. map)": whole_isam2,
+        "refine_isam2_map_s": whole.line_map.stats["stage_seconds"].get("map_s"),
         "line_isam2_update": _stats(line_update),
         "line_isam2_step": _stats(line_step),
         "point_isam2_update": _stats(point_update),
@@ -244,7 +276,8 @@ def main() -> None:
         "point_variables_reeliminated_total": int(sum(point.reeliminated)),
         "line_factors_recalculated_total": int(sum(line_recalculated)),
         "point_factors_recalculated_total": int(sum(point.recalculated)),
-        "batch_total_s (iSAM2 + LM)": batch_total,
+        "batch_total_s (iSAM2 steps + LM)": batch_total,
+        "batch_over_isam2_whole": batch_total / whole_isam2,
         "batch_lm_s": batch.line_map.stats["stage_seconds"].get("batch_s"),
         "batch_lm_iterations": batch.stats.lm_iterations,
     }

@@ -1,0 +1,121 @@
+"""The iSAM2 runner's shortcuts against the whole-graph computations they replace."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from linebackend.datasets.synthetic import ObservationConfig, simulate
+from linebackend.factors.keys import line_u_key
+from linebackend.graph import GraphBuilder
+from linebackend.isam import IsamRunner, _EstimateReader
+
+
+@pytest.fixture(scope="module")
+def warehouse_log():
+    # a scene the camera leaves and comes back to: parts of the Bayes tree stay untouched
+    return simulate("warehouse", frames=120, seed=2,
+                    config=ObservationConfig(outlier_rate=0.1))
+
+
+def test_estimate_reader_equals_calculate_estimate(warehouse_log):
+    builder = GraphBuilder(warehouse_log.header)
+    runner = IsamRunner(builder)
+    for frame in warehouse_log.frames[:60]:
+        runner.step(frame)
+    full = runner.isam.calculateEstimate()
+    reader = _EstimateReader(runner.isam)
+    kinds = {"x": 0, "u": 0, "w": 0}
+    for key in full.keys():
+        kind = chr(gtsam.Symbol(key).chr())
+        assert reader.exists(key)
+        if kind == "x":
+            np.testing.assert_array_equal(reader.atPose3(key).matrix(), full.atPose3(key).matrix())
+        elif kind == "u":
+            np.testing.assert_array_equal(reader.atRot3(key).matrix(), full.atRot3(key).matrix())
+        elif kind == "w":
+            assert reader.atRot2(key).theta() == full.atRot2(key).theta()
+        kinds[kind] += 1
+    assert kinds["x"] == 60 and kinds["u"] == kinds["w"] > 10
+    assert not reader.exists(line_u_key(10**6))
+
+
+def test_gate_of_moved_variables_finds_what_the_whole_gate_finds(warehouse_log):
+    """Every online full gate: an active observation on variables that did not move has
+    exactly the χ² it had at the previous full gate, and the observations over the threshold
+    among those on moved variables are those over it among all active ones."""
+    builder = GraphBuilder(warehouse_log.header)
+    runner = IsamRunner(builder)
+    checked = []
+    previous: dict[int, float] = {}
+    original = runner._gate_moved
+
+    def compare():
+        estimate = runner.estimate
+        every = [c for c in builder.active_line_observations()
+                 if estimate.exists(line_u_key(c[0]))]
+        chi2 = dict(zip((c[2] for c in every),
+                        builder.whitened_chi2([(j, o) for j, o, _ in every], estimate),
+                        strict=True))
+        frames, lines = runner._moved_since_full_gate()
+        moved = {c[2] for c in builder.active_line_observations(
+            lines | runner._lines_removed_from, frames)}
+        unmoved = [i for i in chi2 if i not in moved and i in previous]
+        for i in unmoved:
+            assert chi2[i] == previous[i]
+        threshold = runner.online_outlier_chi2
+        assert ({i for i in moved if chi2.get(i, 0.0) > threshold}
+                == {i for i, v in chi2.items() if v > threshold})
+        checked.append((len(moved), len(chi2), len(unmoved)))
+        original()
+        previous.clear()
+        estimate = runner.estimate
+        kept = [c for c in builder.active_line_observations()
+                if estimate.exists(line_u_key(c[0]))]
+        previous.update(zip((c[2] for c in kept),
+                            builder.whitened_chi2([(j, o) for j, o, _ in kept], estimate),
+                            strict=True))
+
+    runner._gate_moved = compare
+    for frame in warehouse_log.frames:
+        runner.step(frame)
+    assert len(checked) == len(warehouse_log.frames) // runner.config.full_gate_every
+    assert sum(unmoved for *_, unmoved in checked) > 0  # the invariant was exercised
+
+
+def test_no_step_after_finish(warehouse_log):
+    builder = GraphBuilder(warehouse_log.header)
+    runner = IsamRunner(builder)
+    for frame in warehouse_log.frames[:20]:
+        runner.step(frame)
+    runner.finish()
+    with pytest.raises(RuntimeError, match="after finish"):
+        runner.step(warehouse_log.frames[20])
+
+
+def test_squared_errors_match_an_independent_projection(warehouse_log):
+    """The gate's endpoint distances (vectorised over distinct poses and lines) against the
+    plain formula of the triangulation module, observation by observation."""
+    from linebackend.factors.keys import line_w_key, pose_key
+    from linebackend.geometry import plucker_from_orthonormal
+    from linebackend.triangulation import reprojection_errors_px
+
+    builder = GraphBuilder(warehouse_log.header)
+    runner = IsamRunner(builder)
+    for frame in warehouse_log.frames[:50]:
+        runner.step(frame)
+    estimate = runner.estimate
+    pairs = [(j, o) for j, o, _ in builder.active_line_observations()]
+    rng = np.random.default_rng(0)
+    pairs = [pairs[i] for i in rng.permutation(len(pairs))[:300]]  # any order
+    ours = builder.squared_errors_px(pairs, estimate)
+    for (j, o), value in zip(pairs, ours, strict=True):
+        track = builder.tracks[j]
+        pose = estimate.atPose3(pose_key(track.frames[o])).matrix()
+        W = estimate.atRot2(line_w_key(j))  # noqa: N806
+        d, m = plucker_from_orthonormal(estimate.atRot3(line_u_key(j)).matrix(),
+                                        np.array([W.c(), W.s()]))
+        e = reprojection_errors_px(builder.K, pose[None, :3, :3], pose[None, :3, 3],
+                                   track.segments_px[o][None], d, m)
+        assert value == pytest.approx(float(np.sum(e**2)), rel=1e-9, abs=1e-12)
