@@ -74,7 +74,7 @@ import numpy as np
 from linebackend.errors import InputWarning
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.factors.line_prior import line_prior_factor
-from linebackend.factors.line_reprojection import LineReprojectionBatch
+from linebackend.factors.line_reprojection import LineReprojectionBatch, _GrowingArray
 from linebackend.geometry import orthonormal_from_plucker, plucker_from_orthonormal
 from linebackend.tracks import (
     EXCLUDED_STATES,
@@ -413,6 +413,13 @@ class GraphBuilder:
         self._line_records: dict[int, list[int]] = {}  # line id -> its records (any state)
         self._frame_line_records: dict[int, list[int]] = {}  # frame -> its line records
         self._frame_tracks: dict[int, list[int]] = {}  # frame -> the track ids it observes
+        # Per record (index of self.records): active, a line factor, its frame, line id and
+        # segment — numpy columns, so that a gate over every factor needs no Python per factor.
+        self._rec_active = _GrowingArray((), dtype=np.bool_)
+        self._rec_is_line = _GrowingArray((), dtype=np.bool_)
+        self._rec_frame = _GrowingArray((), dtype=np.int64)
+        self._rec_line = _GrowingArray((), dtype=np.int64)
+        self._rec_segment = _GrowingArray((4,))
         self._last_seen: dict[int, list[Track]] = {}  # frame -> pending tracks observed there
         self._ended_views: dict[int, int] = {}
         self.frames: list[int] = []
@@ -441,6 +448,14 @@ class GraphBuilder:
     def _add_record(self, record: FactorRecord) -> int:
         self.records.append(record)
         index = len(self.records) - 1
+        # the columns of the vectorised gate (see line_records_chi2)
+        line = record.kind is FactorKind.LINE
+        self._rec_active.append(record.active)
+        self._rec_is_line.append(line)
+        self._rec_frame.append(record.frame)
+        self._rec_line.append(record.line_id)
+        self._rec_segment.append(
+            self.tracks[record.line_id].segments_px[record.observation] if line else np.nan)
         if record.line_id >= 0:
             self._line_records.setdefault(record.line_id, []).append(index)
             if record.kind is FactorKind.LINE:
@@ -897,16 +912,61 @@ class GraphBuilder:
         """``|e|²/σ²`` (σ = the gate σ) of observations ``(line_id, obs)`` at ``estimate``."""
         return self.squared_errors_px(pairs, estimate) / self.gate_sigma**2
 
+    def active_line_records(
+        self, lines: Iterable[int] | None = None, frames: Iterable[int] | None = None,
+        among: Iterable[int] | None = None,
+    ) -> np.ndarray:
+        """Return the record indices of the active line factors, in record order.
+
+        Optionally only those on ``lines``/``frames``, or only those of the records ``among``.
+
+        The same observations as :meth:`active_line_observations`, as an array (no Python per
+        factor).
+        """
+        if among is not None:
+            chosen = np.unique(np.fromiter(among, dtype=np.int64))
+            return chosen[self._rec_active.view[chosen] & self._rec_is_line.view[chosen]]
+        mask = self._rec_active.view & self._rec_is_line.view
+        if lines is not None or frames is not None:
+            near = np.zeros(len(mask), dtype=bool)
+            if lines:
+                near |= np.isin(self._rec_line.view, np.fromiter(lines, dtype=np.int64))
+            if frames:
+                near |= np.isin(self._rec_frame.view, np.fromiter(frames, dtype=np.int64))
+            mask &= near
+        return np.flatnonzero(mask)
+
+    def record_line_ids(self, record_indices: np.ndarray) -> np.ndarray:
+        """Line ids of records (vectorised)."""
+        return self._rec_line.view[record_indices]
+
+    def line_records_chi2(self, record_indices: np.ndarray, estimate: gtsam.Values) -> np.ndarray:
+        """:meth:`whitened_chi2` of line factor records given by index (vectorised)."""
+        if len(record_indices) == 0:
+            return np.zeros(0)
+        return self._squared_errors(self._rec_frame.view[record_indices],
+                                    self._rec_line.view[record_indices],
+                                    self._rec_segment.view[record_indices],
+                                    estimate) / self.gate_sigma**2
+
     def squared_errors_px(self, pairs: list[tuple[int, int]], estimate: gtsam.Values) -> np.ndarray:
         """``|e|²`` in px² (both endpoints) of observations ``(line_id, obs)`` at ``estimate``."""
         if not pairs:
             return np.zeros(0)
         n = len(pairs)
-        # Python per pair only for the lookups; gtsam once per distinct pose and line.
         tracks = self.tracks
         frames = np.fromiter((tracks[j].frames[o] for j, o in pairs), dtype=np.int64, count=n)
         segments = np.array([tracks[j].segments_px[o] for j, o in pairs], dtype=float)
         line_ids = np.fromiter((j for j, _ in pairs), dtype=np.int64, count=n)
+        return self._squared_errors(frames, line_ids, segments, estimate)
+
+    def _squared_errors(self, frames: np.ndarray, line_ids: np.ndarray, segments: np.ndarray,
+                        estimate: gtsam.Values) -> np.ndarray:
+        """Endpoint distances² (px²) of segments in frames on lines.
+
+        gtsam is read once per distinct pose and line.
+        """
+        n = len(frames)
         unique_frames, frame_index = np.unique(frames, return_inverse=True)
         unique_lines, line_index = np.unique(line_ids, return_inverse=True)
         poses = np.array([estimate.atPose3(pose_key(int(f))).matrix() for f in unique_frames])
@@ -971,12 +1031,7 @@ class GraphBuilder:
         """
         landmarks = self.tracks.landmarks()
         if lines is None and frames is None:
-            return [
-                (j, obs)
-                for j in landmarks
-                for obs, state in enumerate(self.tracks[j].states)
-                if state in EXCLUDED_STATES
-            ]
+            return [(j, obs) for j in landmarks for obs in sorted(self.tracks[j].excluded)]
         line_set = set(lines or ())
         frame_set = set(frames or ())
         near = line_set.union(*(self._frame_tracks.get(f, ()) for f in frame_set))
@@ -986,8 +1041,8 @@ class GraphBuilder:
                 continue
             track = self.tracks[j]
             whole = j in line_set
-            pairs.extend((j, obs) for obs, state in enumerate(track.states)
-                         if state in EXCLUDED_STATES and (whole or track.frames[obs] in frame_set))
+            pairs.extend((j, obs) for obs in sorted(track.excluded)
+                         if whole or track.frames[obs] in frame_set)
         return pairs
 
     def remove_observation(self, record_index: int) -> None:
@@ -1015,6 +1070,7 @@ class GraphBuilder:
         """Mark a factor record inactive (removed from the graph)."""
         record = self.records[record_index]
         record.active = False
+        self._rec_active.view[record_index] = False
         if record.batch_index >= 0:
             self.batch.deactivate(record.batch_index)
 

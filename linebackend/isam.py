@@ -623,31 +623,31 @@ class IsamRunner:
         rejected, duplicates) below ``readmit_chi2`` come back.
         """
         builder = self.builder
-        if records is None:
-            candidates = (builder.active_line_observations() if near is None
-                          else builder.active_line_observations(*near))
+        if records is not None:
+            candidates = builder.active_line_records(among=records)
+        elif near is None:
+            candidates = builder.active_line_records()
         else:
-            candidates = [
-                (builder.records[i].line_id, builder.records[i].observation, i)
-                for i in records
-                if builder.records[i].line_id >= 0 and builder.records[i].observation >= 0
-                and builder.records[i].active
-            ]
+            candidates = builder.active_line_records(*near)
         estimate = self._view()
-        present = {j: estimate.exists(line_u_key(j)) for j in {c[0] for c in candidates}}
-        candidates = [c for c in candidates if present[c[0]]]
+        line_ids = builder.record_line_ids(candidates)
+        lines = np.unique(line_ids)
+        present = lines[np.array([estimate.exists(line_u_key(int(j))) for j in lines],
+                                 dtype=bool)] if len(lines) else lines
+        candidates = candidates[np.isin(line_ids, present)]
         demoted = False
-        if candidates:
-            chi2 = builder.whitened_chi2([(j, o) for j, o, _ in candidates], estimate)
+        if len(candidates):
+            chi2 = builder.line_records_chi2(candidates, estimate)
             touched = set()
-            for (line_id, _obs, index), value in zip(candidates, chi2, strict=True):
-                if value > threshold:
-                    builder.remove_observation(index)
-                    slot = builder.records[index].graph_index
-                    if slot >= 0:
-                        self._pending_removals.append(slot)
-                    self.outliers_removed += 1
-                    touched.add(line_id)
+            for index in candidates[chi2 > threshold]:
+                index = int(index)
+                line_id = builder.records[index].line_id
+                builder.remove_observation(index)
+                slot = builder.records[index].graph_index
+                if slot >= 0:
+                    self._pending_removals.append(slot)
+                self.outliers_removed += 1
+                touched.add(line_id)
             self._lines_removed_from |= touched
             need = builder.config.triangulation.min_views
             for line_id in touched:

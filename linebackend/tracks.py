@@ -100,6 +100,9 @@ class Track:
     last_check_views: int = 0
     #: the line (d, m = p × d) of the last attempt, if one was computed
     candidate: tuple[np.ndarray, np.ndarray] | None = None
+    #: indices of the observations in an excluded state (rejected, removed, duplicate), kept
+    #: by :class:`TrackBook` with ``states`` (so a gate need not scan every observation)
+    excluded: set[int] = field(default_factory=set)
 
     @property
     def initialised(self) -> bool:
@@ -192,6 +195,10 @@ class TrackBook:
             raise ValueError("an active observation needs its factor record")
         track.states[obs] = state
         track.records[obs] = record if state is ObservationState.ACTIVE else -1
+        if state in EXCLUDED_STATES:
+            track.excluded.add(obs)
+        else:
+            track.excluded.discard(obs)
 
     def promote(self, track: Track, frame: int) -> None:
         """PENDING → LANDMARK; the caller then sets each observation's state."""
@@ -218,6 +225,7 @@ class TrackBook:
         track.reason = reason
         track.states = [ObservationState.PENDING] * len(track.states)
         track.records = [-1] * len(track.records)
+        track.excluded = set()
         track.last_attempt_views = track.last_check_views = len(track)
         track.history.append(Transition(frame, TrackState.PENDING, reason))
         self.demotions += 1

@@ -119,3 +119,22 @@ def test_squared_errors_match_an_independent_projection(warehouse_log):
         e = reprojection_errors_px(builder.K, pose[None, :3, :3], pose[None, :3, 3],
                                    track.segments_px[o][None], d, m)
         assert value == pytest.approx(float(np.sum(e**2)), rel=1e-9, abs=1e-12)
+
+
+def test_track_excluded_sets_follow_the_states(warehouse_log):
+    """Each track's ``excluded`` set (what the gates' readmission reads) equals the
+    observations in an excluded state, through removals, readmissions and demotions."""
+    from linebackend.tracks import EXCLUDED_STATES
+
+    builder = GraphBuilder(warehouse_log.header)
+    runner = IsamRunner(builder)
+    for frame in warehouse_log.frames:
+        runner.step(frame)
+    runner.finish()
+    assert runner.outliers_removed > 0
+    some = 0
+    for track in builder.tracks.values():
+        expected = {k for k, s in enumerate(track.states) if s in EXCLUDED_STATES}
+        assert track.excluded == expected
+        some += len(expected)
+    assert some > 0
