@@ -46,10 +46,56 @@ from dataclasses import dataclass
 import numpy as np
 
 from linebackend.factors import line_reprojection as _line_reprojection
-from linebackend.geometry import orthonormal_from_plucker, plucker_D_orthonormal
+from linebackend.geometry import (  # noqa: F401 - the last two were importable from here
+    DEGENERATE_RTOL,
+    _deterministic_perpendicular,
+    orthonormal_from_plucker,
+    plucker_D_orthonormal,
+)
 
 #: Number of pixel coordinates of a segment, [x1, y1, x2, y2].
 SEGMENT_DIM = 4
+
+# Speed (the primitives below are called thousands of times per log on 3..60 views, where
+# numpy's per-call overhead dominates): the private helpers take already-validated float
+# arrays, cache K⁻¹, reuse what depends only on the views across the evaluations of one
+# solve, and do 3-vector arithmetic on Python floats. They keep the *same floating-point
+# operations in the same order* as the straightforward numpy code (a BLAS product stays the
+# same BLAS product: its FMAs cannot be reproduced elementwise), so the results are
+# bit-identical — which matters: the accept/reject test of the Gauss–Newton steps in
+# :func:`refine_line` flips on last-bit differences near convergence (measured: a 1-ulp
+# change of the segments moves 10 of 357 refined lines of a log by up to 1.6e-8).
+# tests/test_triangulation_fast.py checks this against the previous implementation.
+
+#: columns (1, 2, 0) and (2, 0, 1) of an (n, 3) array: a × b = a[A] b[B] − a[B] b[A]
+_PERM_A = np.array([1, 2, 0])
+_PERM_B = np.array([2, 0, 1])
+_DAMPING = 1e-9 * np.eye(4)
+_EYE3 = np.eye(3)
+_DAMPING.setflags(write=False)
+_EYE3.setflags(write=False)
+_K_INV_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def _k_inv(K: np.ndarray) -> np.ndarray:  # noqa: N803
+    """``np.linalg.inv(K)``, cached per distinct K (read-only)."""
+    K = np.asarray(K)  # noqa: N806
+    key = (K.dtype.str, K.shape, K.tobytes())
+    inverse = _K_INV_CACHE.get(key)
+    if inverse is None:
+        inverse = np.linalg.inv(K)
+        inverse.setflags(write=False)
+        if len(_K_INV_CACHE) >= 32:
+            _K_INV_CACHE.clear()
+        _K_INV_CACHE[key] = inverse
+    return inverse
+
+
+def _cross3(a, b) -> list[float]:
+    """Cross product of two 3-vectors (on Python floats), as a list."""
+    a0, a1, a2 = a
+    b0, b1, b2 = b
+    return [a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0]
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -60,9 +106,150 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
+    if a.shape == (3,) and b.shape == (3,):
+        return np.array(_cross3(a.tolist(), b.tolist()))
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    np.subtract(a1 * b2, a2 * b1, out=out[..., 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[..., 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[..., 2])
+    return out
+
+
+def _norm3(v: np.ndarray) -> float:
+    """``float(np.linalg.norm(v))`` of a float (3,) array (the same BLAS dot)."""
+    return math.sqrt(v.dot(v))
+
+
+def _orthonormal_from_plucker_unchecked(
+    d: np.ndarray, m: np.ndarray, klein_tol: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`linebackend.geometry.orthonormal_from_plucker` of float (3,) arrays, same numbers.
+
+    Without the input conversion and shape validation (the callers here pass float (3,)
+    arrays); the same checks of a zero direction and of the Klein constraint.
+    """
+    d_norm = _norm3(d)
+    if d_norm == 0.0:
+        raise ValueError("orthonormal_from_plucker: the direction d is zero")
+    u2 = d / d_norm
+    scale = math.sqrt(d @ d + m @ m)
+    klein = abs(float(d @ m)) / (d_norm * scale)
+    if klein > klein_tol:
+        raise ValueError(
+            f"orthonormal_from_plucker: d·m violates the Klein constraint "
+            f"(residual {klein:.3g} > {klein_tol:.3g}); call project_to_klein() first"
+        )
+    m_perp = m - float(m @ u2) * u2
+    m_norm = _norm3(m_perp)
+    if m_norm <= DEGENERATE_RTOL * d_norm:
+        u1 = _deterministic_perpendicular(u2).tolist()
+        w = np.array([0.0, 1.0])
+    else:
+        u1 = (m_perp / m_norm).tolist()
+        w = np.array([m_norm, d_norm]) / float(np.hypot(m_norm, d_norm))
+    u2 = u2.tolist()
+    u3 = _cross3(u1, u2)
+    rot_u = np.array([[u1[0], u2[0], u3[0]], [u1[1], u2[1], u3[1]], [u1[2], u2[2], u3[2]]])
+    return rot_u, w
+
+
+class _JacobianViews:
+    """What :func:`line_errors_and_jacobian` needs of the views alone, for repeated lines."""
+
+    __slots__ = ("K_inv", "K_inv_T", "Rt", "t_a", "t_b", "x", "_dmc_dd", "_t")
+
+    def __init__(self, K, rotations, centres, segments):  # noqa: N803
+        n = len(segments)
+        self.K_inv = _k_inv(K)
+        self.K_inv_T = self.K_inv.T
+        self.Rt = np.transpose(rotations, (0, 2, 1))  # camera_R_world
+        self._t = centres
+        self.t_a = centres[:, _PERM_A]
+        self.t_b = centres[:, _PERM_B]
+        x = np.empty((n, 2, 3))
+        x[:, 0, :2] = segments[:, :2]
+        x[:, 1, :2] = segments[:, 2:]
+        x[:, :, 2] = 1.0
+        self.x = x
+        self._dmc_dd = None
+
+    def errors(self, rot_u: np.ndarray, w: np.ndarray):
+        """Endpoint distances ``(n, 2)`` of the line ``(U, w)``, and what the Jacobian reuses."""
+        u = rot_u.tolist()
+        w1, w2 = w.tolist()
+        d0, d1, d2 = w2 * u[0][1], w2 * u[1][1], w2 * u[2][1]
+        m = np.array([w1 * u[0][0], w1 * u[1][0], w1 * u[2][0]])
+        # m − t × d, with (t × d) = t[A] d[B] − t[B] d[A]
+        v = m - (self.t_a * np.array([d2, d0, d1]) - self.t_b * np.array([d1, d2, d0]))
+        m_c = np.einsum("nij,nj->ni", self.Rt, v)
+        lines = m_c @ self.K_inv  # rows of (K⁻ᵀ m_c)ᵀ
+        rho = np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-300)
+        e = np.einsum("nki,ni->nk", self.x, lines) / rho[:, None]
+        return e, (u, w1, w2, lines, rho)
+
+    def jacobian(self, e: np.ndarray, state) -> np.ndarray:
+        """Return the ``(n, 2, 4)`` Jacobian of :meth:`errors` w.r.t. the tangent [θ, φ]."""
+        u, w1, w2, lines, rho = state
+        de_dl = self.x.copy()
+        de_dl[:, :, :2] -= e[:, :, None] * (lines[:, None, :2] / rho[:, None, None])
+        de_dl /= rho[:, None, None]
+        de_dmc = de_dl @ self.K_inv_T  # l = K⁻ᵀ m_c
+        if self._dmc_dd is None:
+            t = self._t
+            skew_t = np.zeros((len(t), 3, 3))
+            skew_t[:, 0, 1], skew_t[:, 0, 2], skew_t[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+            skew_t -= np.transpose(skew_t, (0, 2, 1))
+            self._dmc_dd = -self.Rt @ skew_t
+        # plucker_D_orthonormal(U, w), rows [d; m]:
+        #   d rows: [ w2 u3,   0,     −w2 u1,  w1 u2 ]
+        #   m rows: [ 0,      −w1 u3,  w1 u2, −w2 u1 ]
+        jac_dm = np.array(
+            [
+                [w2 * u[0][2], 0.0, -w2 * u[0][0], w1 * u[0][1]],
+                [w2 * u[1][2], 0.0, -w2 * u[1][0], w1 * u[1][1]],
+                [w2 * u[2][2], 0.0, -w2 * u[2][0], w1 * u[2][1]],
+                [0.0, -w1 * u[0][2], w1 * u[0][1], -w2 * u[0][0]],
+                [0.0, -w1 * u[1][2], w1 * u[1][1], -w2 * u[1][0]],
+                [0.0, -w1 * u[2][2], w1 * u[2][1], -w2 * u[2][0]],
+            ]
+        )
+        dmc_dtangent = self._dmc_dd @ jac_dm[:3] + self.Rt @ jac_dm[3:]
+        return de_dmc @ dmc_dtangent
+
+
+class _ReprojectionViews:
+    """What :func:`reprojection_errors_px` needs of the views alone, for repeated lines."""
+
+    __slots__ = ("K_T", "rotations", "t_a", "t_b", "segments", "n")
+
+    def __init__(self, K, rotations, centres, segments):  # noqa: N803
+        self.K_T = K.T
+        self.rotations = rotations
+        self.t_a = centres[:, _PERM_A]
+        self.t_b = centres[:, _PERM_B]
+        self.segments = segments
+        self.n = len(segments)
+
+    def errors(self, d: np.ndarray, m: np.ndarray) -> np.ndarray:
+        """Signed endpoint distances (px) ``(n, 2)`` of the line ``(d, m)`` (float arrays)."""
+        d0, d1, d2 = d.tolist()
+        v = m - (self.t_a * np.array([d2, d0, d1]) - self.t_b * np.array([d1, d2, d0]))
+        m_camera = np.einsum("nji,nj->ni", self.rotations, v)
+        image_lines = np.linalg.solve(self.K_T, m_camera.T).T
+        norms = np.maximum(np.linalg.norm(image_lines[:, :2], axis=1), 1e-300)
+        s = self.segments
+        l0, l1, l2 = image_lines[:, 0], image_lines[:, 1], image_lines[:, 2]
+        out = np.empty((self.n, 2))
+        out[:, 0] = l0 * s[:, 0] + l1 * s[:, 1] + l2
+        out[:, 1] = l0 * s[:, 2] + l1 * s[:, 3] + l2
+        out /= norms[:, None]
+        return out
+
+    def worst(self, d: np.ndarray, m: np.ndarray) -> np.ndarray:
+        """Each view's worst endpoint distance (px)."""
+        return np.max(np.abs(self.errors(d, m)), axis=1)
 
 
 def line_reprojection_errors(
@@ -171,16 +358,25 @@ def backprojection_planes(
 ) -> np.ndarray:
     """World planes ``[nx, ny, nz, w]`` (unit normal) through each camera centre and segment."""
     segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
-    ones = np.ones(len(segments))
-    a = np.column_stack([segments[:, 0], segments[:, 1], ones])
-    b = np.column_stack([segments[:, 2], segments[:, 3], ones])
-    image_lines = _cross(a, b)
+    return _backprojection_planes(K, world_R_camera, world_t_camera, segments)
+
+
+def _backprojection_planes(K, rotations, centres, segments) -> np.ndarray:  # noqa: N803
+    """:func:`backprojection_planes` of a float ``(n, 4)`` segment array."""
+    n = len(segments)
+    x1, y1, x2, y2 = segments[:, 0], segments[:, 1], segments[:, 2], segments[:, 3]
+    # l = a × b of a = (x1, y1, 1), b = (x2, y2, 1) (the products by 1 are exact)
+    image_lines = np.empty((n, 3))
+    np.subtract(y1, y2, out=image_lines[:, 0])
+    np.subtract(x2, x1, out=image_lines[:, 1])
+    np.subtract(x1 * y2, y1 * x2, out=image_lines[:, 2])
     normals_camera = image_lines @ K  # (Kᵀ l)ᵀ = lᵀ K
-    normals_world = np.einsum("nij,nj->ni", world_R_camera, normals_camera)
+    normals_world = np.einsum("nij,nj->ni", rotations, normals_camera)
     norms = np.linalg.norm(normals_world, axis=1, keepdims=True)
-    normals_world = normals_world / np.maximum(norms, 1e-300)
-    offsets = -np.einsum("ni,ni->n", normals_world, world_t_camera)
-    return np.column_stack([normals_world, offsets])
+    planes = np.empty((n, 4))
+    np.divide(normals_world, np.maximum(norms, 1e-300), out=planes[:, :3])
+    np.negative(np.einsum("ni,ni->n", planes[:, :3], centres), out=planes[:, 3])
+    return planes
 
 
 def max_plane_angle_deg(normals: np.ndarray) -> float:
@@ -201,15 +397,23 @@ def line_from_planes_svd(planes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ``A, B`` spanning the line. NaNs when the line is at infinity.
     """
     planes = np.asarray(planes, dtype=float)
+    d, m = _line_from_planes(planes)
+    if d is None:
+        return np.full(3, np.nan), np.full(3, np.nan)
+    return np.array(d), np.array(m)
+
+
+def _line_from_planes(planes: np.ndarray) -> tuple[list | None, list | None]:
+    """:func:`line_from_planes_svd` on Python floats; ``(None, None)`` for a line at infinity."""
     # The 4×4 normal matrix has the same right singular vectors and is cheaper for many rows.
     _, vecs = np.linalg.eigh(planes.T @ planes)
-    a, b = vecs[:, 1], vecs[:, 0]
-    d = a[3] * b[:3] - b[3] * a[:3]
-    m = _cross(a[:3], b[:3])
-    norm = float(np.linalg.norm(d))
+    (b0, a0, _, _), (b1, a1, _, _), (b2, a2, _, _), (b3, a3, _, _) = vecs.tolist()
+    d = np.array([a3 * b0 - b3 * a0, a3 * b1 - b3 * a1, a3 * b2 - b3 * a2])
+    norm = _norm3(d)
     if norm < 1e-12:
-        return np.full(3, np.nan), np.full(3, np.nan)
-    return d / norm, m / norm
+        return None, None
+    m = _cross3((a0, a1, a2), (b0, b1, b2))
+    return [x / norm for x in d.tolist()], [x / norm for x in m]
 
 
 def _conditioned_line(
@@ -218,8 +422,11 @@ def _conditioned_line(
     """Triangulate in the frame X' = (X − centre)/scale, return the line in the world."""
     conditioned = planes.copy()
     conditioned[:, 3] = (planes[:, 3] + planes[:, :3] @ centre) / scale
-    d, m_scaled = line_from_planes_svd(conditioned)
-    return d, scale * m_scaled + _cross(centre, d)
+    d, m_scaled = _line_from_planes(conditioned)
+    if d is None:
+        return np.full(3, np.nan), np.full(3, np.nan)
+    c = _cross3(centre.tolist(), d)
+    return np.array(d), np.array([scale * m_scaled[k] + c[k] for k in range(3)])
 
 
 def reprojection_errors_px(
@@ -235,12 +442,17 @@ def reprojection_errors_px(
     The camera-frame moment is ``m_c = Rᵀ (m − t × d)``; the image line is ``l ∝ K⁻ᵀ m_c``.
     """
     segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
-    m_camera = np.einsum("nji,nj->ni", world_R_camera, m - _cross(world_t_camera, d))
-    image_lines = np.linalg.solve(K.T, m_camera.T).T
-    norms = np.maximum(np.linalg.norm(image_lines[:, :2], axis=1), 1e-300)
-    e1 = image_lines[:, 0] * segments[:, 0] + image_lines[:, 1] * segments[:, 1] + image_lines[:, 2]
-    e2 = image_lines[:, 0] * segments[:, 2] + image_lines[:, 1] * segments[:, 3] + image_lines[:, 2]
-    return np.column_stack([e1, e2]) / norms[:, None]
+    centres = np.asarray(world_t_camera, dtype=float)
+    d = np.asarray(d, dtype=float)
+    if d.shape != (3,) or centres.ndim != 2:  # broadcast inputs: the general arithmetic
+        m_camera = np.einsum("nji,nj->ni", world_R_camera, m - _cross(centres, d))
+        image_lines = np.linalg.solve(K.T, m_camera.T).T
+        norms = np.maximum(np.linalg.norm(image_lines[:, :2], axis=1), 1e-300)
+        e1 = image_lines[:, 0] * segments[:, 0] + image_lines[:, 1] * segments[:, 1]
+        e2 = image_lines[:, 0] * segments[:, 2] + image_lines[:, 1] * segments[:, 3]
+        return np.column_stack([e1 + image_lines[:, 2], e2 + image_lines[:, 2]]) / norms[:, None]
+    views = _ReprojectionViews(K, world_R_camera, centres, segments)
+    return views.errors(d, np.asarray(m, dtype=float))
 
 
 def endpoint_points_on_line(
@@ -258,12 +470,14 @@ def endpoint_points_on_line(
     """
     segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
     n = len(segments)
+    d = np.asarray(d, dtype=float)
     p0 = _cross(d, m)
-    K_inv = np.linalg.inv(K)  # noqa: N806
+    K_inv = _k_inv(K)  # noqa: N806
     lambdas = np.empty((n, 2))
     depths = np.empty((n, 2))
+    pixels = np.ones((n, 3))
     for k, (cols) in enumerate(((0, 1), (2, 3))):
-        pixels = np.column_stack([segments[:, cols[0]], segments[:, cols[1]], np.ones(n)])
+        pixels[:, :2] = segments[:, cols[0]:cols[1] + 1]
         rays = np.einsum("nij,nj->ni", world_R_camera, pixels @ K_inv.T)
         # Minimise |p0 + λ d − (c + s r)|²:
         # [[1, −d·r], [d·r, −r·r]] [λ, s] = [d·w, r·w], w = c − p0.
@@ -297,42 +511,19 @@ def line_errors_and_jacobian(
     ``l = K⁻ᵀ m_c``, ``e_k = x_k·l / |l_12|``, ``∂e_k/∂l = (x_k − e_k (l1, l2, 0)/ρ)/ρ``.
     """
     segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
-    n = len(segments)
-    u = np.asarray(rot_u, dtype=float)
-    d = w[1] * u[:, 1]
-    m = w[0] * u[:, 0]
-    K_inv = np.linalg.inv(K)  # noqa: N806
-    t = np.asarray(world_t_camera, dtype=float)
-    Rt = np.transpose(world_R_camera, (0, 2, 1))  # noqa: N806 - camera_R_world
-    m_c = np.einsum("nij,nj->ni", Rt, m - _cross(t, d))
-    lines = m_c @ K_inv  # rows of (K⁻ᵀ m_c)ᵀ
-    rho = np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-300)
-    x = np.empty((n, 2, 3))
-    x[:, 0, :2] = segments[:, :2]
-    x[:, 1, :2] = segments[:, 2:]
-    x[:, :, 2] = 1.0
-    e = np.einsum("nki,ni->nk", x, lines) / rho[:, None]
-    de_dl = x.copy()
-    de_dl[:, :, :2] -= e[:, :, None] * (lines[:, None, :2] / rho[:, None, None])
-    de_dl /= rho[:, None, None]
-    de_dmc = de_dl @ K_inv.T  # l = K⁻ᵀ m_c
-    skew_t = np.zeros((n, 3, 3))
-    skew_t[:, 0, 1], skew_t[:, 0, 2], skew_t[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
-    skew_t -= np.transpose(skew_t, (0, 2, 1))
-    dmc_dd = -Rt @ skew_t
-    jac_dm = plucker_D_orthonormal(u, w)  # rows [d; m]
-    dmc_dtangent = dmc_dd @ jac_dm[:3] + Rt @ jac_dm[3:]
-    return e, de_dmc @ dmc_dtangent
+    t = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
+    views = _JacobianViews(K, world_R_camera, t, segments)
+    e, state = views.errors(np.asarray(rot_u, dtype=float), np.asarray(w, dtype=float))
+    return e, views.jacobian(e, state)
 
 
 def _rodrigues(theta: np.ndarray) -> np.ndarray:
-    angle = float(np.linalg.norm(theta))
-    k = np.array(
-        [[0.0, -theta[2], theta[1]], [theta[2], 0.0, -theta[0]], [-theta[1], theta[0], 0.0]]
-    )
+    angle = _norm3(theta)
+    t0, t1, t2 = theta.tolist()
+    k = np.array([[0.0, -t2, t1], [t2, 0.0, -t0], [-t1, t0, 0.0]])
     if angle < 1e-12:
-        return np.eye(3) + k
-    return np.eye(3) + math.sin(angle) / angle * k + (1.0 - math.cos(angle)) / angle**2 * (k @ k)
+        return _EYE3 + k
+    return _EYE3 + math.sin(angle) / angle * k + (1.0 - math.cos(angle)) / angle**2 * (k @ k)
 
 
 def refine_line(
@@ -353,40 +544,50 @@ def refine_line(
     rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
     centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
     segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
+    return _refine_line(K, rotations, centres, segments, d, m, iterations)
+
+
+def _refine_line(K, rotations, centres, segments, d, m, iterations):  # noqa: N803
+    """:func:`refine_line` of validated arrays.
+
+    The Jacobian is only evaluated where a step is taken from (not at a rejected step nor after
+    the last one); otherwise the arithmetic of evaluating errors and Jacobian together.
+    """
     origin = centres.mean(axis=0)
     local = centres - origin
-    rot_u, w = orthonormal_from_plucker(d, np.asarray(m) - _cross(origin, d), klein_tol=1e-6)
+    d_in = np.array(d, dtype=float).reshape(-1)
+    moment = np.array(m, dtype=float).reshape(-1)
+    moment = moment - np.array(_cross3(origin.tolist(), d_in.tolist()))
+    rot_u, w = _orthonormal_from_plucker_unchecked(d_in, moment, 1e-6)
     phi = math.atan2(w[1], w[0])
+    views = _JacobianViews(K, rotations, local, segments)
 
-    def evaluate(rot_u, phi):
-        return line_errors_and_jacobian(
-            K, rotations, local, segments, rot_u, np.array([math.cos(phi), math.sin(phi)])
-        )
-
-    e, jac = evaluate(rot_u, phi)
+    e, state = views.errors(rot_u, np.array([math.cos(phi), math.sin(phi)]))
+    jac = None
     cost = float(np.sum(e * e))
     for _ in range(iterations):
-        jac = jac.reshape(-1, 4)
+        if jac is None:
+            jac = views.jacobian(e, state).reshape(-1, 4)
         try:
-            step = -np.linalg.solve(jac.T @ jac + 1e-9 * np.eye(4), jac.T @ e.reshape(-1))
+            step = -np.linalg.solve(jac.T @ jac + _DAMPING, jac.T @ e.reshape(-1))
         except np.linalg.LinAlgError:
             break
         new_u = rot_u @ _rodrigues(step[:3])
         new_phi = phi + step[3]
-        e_new, jac_new = evaluate(new_u, new_phi)
+        e_new, state_new = views.errors(new_u, np.array([math.cos(new_phi), math.sin(new_phi)]))
         new_cost = float(np.sum(e_new * e_new))
         if not new_cost <= cost:
             break
-        rot_u, phi, e, jac, cost = new_u, new_phi, e_new, jac_new, new_cost
-        if np.linalg.norm(step) < 1e-12:
+        rot_u, phi, e, state, cost, jac = new_u, new_phi, e_new, state_new, new_cost, None
+        if math.sqrt(step.dot(step)) < 1e-12:
             break
     d_out = math.sin(phi) * rot_u[:, 1]
     m_local = math.cos(phi) * rot_u[:, 0]
-    norm = float(np.linalg.norm(d_out))
+    norm = _norm3(d_out)
     if norm < 1e-12:
         return np.asarray(d, float), np.asarray(m, float)
     d_out, m_local = d_out / norm, m_local / norm
-    return d_out, m_local + _cross(origin, d_out)
+    return d_out, m_local + np.array(_cross3(origin.tolist(), d_out.tolist()))
 
 
 def triangulate_line(
@@ -430,28 +631,35 @@ def triangulate_line(
 
     if n < config.min_views:
         return result(TriangulationStatus.TOO_FEW_VIEWS)
-    planes = backprojection_planes(K, rotations, centres, segments)
+    planes = _backprojection_planes(K, rotations, centres, segments)
     angle = max_plane_angle_deg(planes[:, :3])
     if not np.all(np.isfinite(planes)) or angle < config.min_plane_angle_deg:
         return result(TriangulationStatus.SMALL_ANGLE, angle=angle)
     centre = centres.mean(axis=0)
     scale = max(float(np.max(np.linalg.norm(centres - centre, axis=1))), 1e-3)
     max_rejected = int(math.floor(config.max_rejected_fraction * n))
+    information_reprojection = None
+    if information_views is not None:
+        info_R, info_t, info_s = information_views  # noqa: N806
+        info_R = np.asarray(info_R, dtype=float).reshape(-1, 3, 3)  # noqa: N806
+        info_t = np.asarray(info_t, dtype=float).reshape(-1, 3)
+        info_s = np.asarray(info_s, dtype=float).reshape(-1, SEGMENT_DIM)
+        information_reprojection = _ReprojectionViews(K, info_R, info_t, info_s)
 
     def information_status(d, m) -> tuple[TriangulationStatus, LineUncertainty]:
         """Apply the uncertainty gate on the information of *all* views that fit (d, m)."""
-        if information_views is None:
+        if information_reprojection is None:
             R_all, t_all, s_all = rotations[inliers], centres[inliers], segments[inliers]  # noqa: N806
         else:
-            R_all, t_all, s_all = information_views  # noqa: N806
-            fits = np.max(np.abs(reprojection_errors_px(K, R_all, t_all, s_all, d, m)), axis=1)
-            fits = fits <= config.max_reprojection_px
+            fits = information_reprojection.worst(d, m) <= config.max_reprojection_px
             if int(fits.sum()) >= config.min_views:
-                R_all, t_all, s_all = R_all[fits], t_all[fits], s_all[fits]  # noqa: N806
+                R_all, t_all, s_all = info_R[fits], info_t[fits], info_s[fits]  # noqa: N806
             else:
                 R_all, t_all, s_all = rotations[inliers], centres[inliers], segments[inliers]  # noqa: N806
-        u = line_uncertainty(K, R_all, t_all, s_all, d, m, config.pixel_sigma)
+        u = _line_uncertainty(K, R_all, t_all, s_all, d, m, config.pixel_sigma)
         return uncertainty_status(u, config), u
+
+    reprojection = _ReprojectionViews(K, rotations, centres, segments)
 
     d, m = _conditioned_line(planes, centre, scale)
     if not np.all(np.isfinite(d)):
@@ -463,7 +671,7 @@ def triangulate_line(
             return result(status, d, m, angle)
     while True:
         if config.refine_iterations > 0:
-            d, m = refine_line(
+            d, m = _refine_line(
                 K,
                 rotations[inliers],
                 centres[inliers],
@@ -472,9 +680,7 @@ def triangulate_line(
                 m,
                 config.refine_iterations,
             )
-        errors = np.max(
-            np.abs(reprojection_errors_px(K, rotations, centres, segments, d, m)), axis=1
-        )
+        errors = reprojection.worst(d, m)
         inlier_errors = np.where(inliers, errors, -np.inf)
         worst = int(np.argmax(inlier_errors))
         if inlier_errors[worst] <= config.max_reprojection_px:
@@ -498,7 +704,7 @@ def triangulate_line(
     )
     if not np.all(np.isfinite(depths)) or depths.min() < config.min_depth_m:
         return result(TriangulationStatus.NEGATIVE_DEPTH, d, m, angle)
-    p0 = _cross(d, m)
+    p0 = np.array(_cross3(d.tolist(), m.tolist()))
     extent = np.array([p0 + lambdas.min() * d, p0 + lambdas.max() * d])
     return result(TriangulationStatus.OK, d, m, angle, extent, uncertainty)
 
@@ -563,28 +769,45 @@ def line_uncertainty(
     rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
     centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
     segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
+    return _line_uncertainty(K, rotations, centres, segments, d, m, pixel_sigma)
+
+
+def _line_uncertainty(K, rotations, centres, segments, d, m, pixel_sigma):  # noqa: N803
+    """:func:`line_uncertainty` of validated arrays."""
     origin = centres.mean(axis=0)
-    moment = np.asarray(m, dtype=float) - _cross(origin, d)
-    rot_u, w = orthonormal_from_plucker(d, moment, klein_tol=1e-6)
-    _, jac = line_errors_and_jacobian(K, rotations, centres - origin, segments, rot_u, w)
-    jac = jac.reshape(-1, 4)
+    d = np.array(d, dtype=float).reshape(-1)
+    moment = np.asarray(m, dtype=float) - np.array(_cross3(origin.tolist(), d.tolist()))
+    rot_u, w = _orthonormal_from_plucker_unchecked(d, moment.reshape(-1), 1e-6)
+    views = _JacobianViews(K, rotations, centres - origin, segments)
+    jac = views.jacobian(*views.errors(rot_u, w)).reshape(-1, 4)
     information = jac.T @ jac / pixel_sigma**2
     try:
         covariance = np.linalg.inv(information)
     except np.linalg.LinAlgError:
         covariance = np.full((4, 4), np.inf)
-    if not np.all(np.isfinite(covariance)) or np.any(np.diag(covariance) < 0):
+    if not np.isfinite(covariance).all() or (covariance.diagonal() < 0).any():
         return LineUncertainty(np.full((4, 4), np.inf), math.inf, math.inf, math.nan)
     eigenvalues = np.linalg.eigvalsh(information)
     condition = float(eigenvalues[-1] / eigenvalues[0]) if eigenvalues[0] > 0 else math.inf
     w1, w2 = float(w[0]), float(w[1])
-    dir_cov = covariance[np.ix_([0, 2], [0, 2])]
-    pos_jac = np.array([[0.0, -w1 / w2, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0 / w2**2]])
-    pos_cov = pos_jac @ covariance @ pos_jac.T
+    c = covariance.tolist()
+    # The direction block [[C00, C02], [C20, C22]] and the position covariance J C Jᵀ of
+    # J = [[0, −w1/w2, 0, 0], [0, 0, 0, 1/w2²]]: one product per entry (the zeros of J add
+    # exact zeros), (a C11) a, (b C31) a, (b C33) b. eigvalsh reads the lower triangles; both
+    # 2×2 in one call.
+    a, b = -w1 / w2, 1.0 / w2**2
+    p10 = (b * c[3][1]) * a
+    blocks = np.array(
+        [
+            [[c[0][0], c[2][0]], [c[2][0], c[2][2]]],
+            [[(a * c[1][1]) * a, p10], [p10, (b * c[3][3]) * b]],
+        ]
+    )
+    largest = np.linalg.eigvalsh(blocks)[:, -1]
     return LineUncertainty(
         covariance=covariance,
-        direction_sigma_deg=math.degrees(math.sqrt(max(np.linalg.eigvalsh(dir_cov)[-1], 0.0))),
-        position_sigma_m=math.sqrt(max(np.linalg.eigvalsh(pos_cov)[-1], 0.0)),
+        direction_sigma_deg=math.degrees(math.sqrt(max(largest[0], 0.0))),
+        position_sigma_m=math.sqrt(max(largest[1], 0.0)),
         distance_m=abs(w1 / w2),
         information_condition=condition,
     )
@@ -616,7 +839,7 @@ def consensus_inliers(
     if n < 2:
         return None
     frames = np.arange(n) if frames is None else np.asarray(frames)
-    planes = backprojection_planes(K, rotations, centres, segments)
+    planes = _backprojection_planes(K, rotations, centres, segments)
     if not np.all(np.isfinite(planes)):
         return None
     centre = centres.mean(axis=0)
@@ -625,6 +848,7 @@ def consensus_inliers(
     min_cos = math.cos(math.radians(max(config.min_plane_angle_deg, 0.1)))
     best, best_support = None, 0
     tried = 0
+    reprojection = _ReprojectionViews(K, rotations, centres, segments)
     for a_index, i in enumerate(picks):
         for j in picks[a_index + 1:]:
             if tried >= max_hypotheses:
@@ -635,9 +859,7 @@ def consensus_inliers(
             d, m = _conditioned_line(planes[[i, j]], centre, scale)
             if not np.all(np.isfinite(d)):
                 continue
-            errors = np.max(np.abs(reprojection_errors_px(K, rotations, centres, segments, d, m)),
-                            axis=1)
-            inliers = errors <= config.max_reprojection_px
+            inliers = reprojection.worst(d, m) <= config.max_reprojection_px
             support = len(set(frames[inliers].tolist()))
             if support > best_support:
                 best, best_support = inliers, support
