@@ -426,9 +426,26 @@ def groundtruth_alignment(snapshot: MapSnapshot, groundtruth: GroundTruth) -> tu
     centres are nearly collinear; identity without common frames): the same rule, without a
     ``Pose3`` per frame.
     """
-    frames = snapshot.frames.tolist()
-    matched = np.array([i for i, f in enumerate(frames) if int(f) in groundtruth.poses],
-                       dtype=np.int64)
+    last = _ALIGNMENT_CACHE.get("last")
+    if last is not None and last[0] is snapshot and last[1] is groundtruth:
+        return last[2]  # the colours and the accuracy plots of one snapshot: aligned once
+    result = _groundtruth_alignment(snapshot, groundtruth)
+    _ALIGNMENT_CACHE["last"] = (snapshot, groundtruth, result)
+    return result
+
+
+_ALIGNMENT_CACHE: dict[str, tuple] = {}
+
+
+def _groundtruth_alignment(snapshot: MapSnapshot, groundtruth: GroundTruth) -> tuple[
+        np.ndarray, Alignment]:
+    _groundtruth_positions(groundtruth, np.zeros(0, dtype=np.int64))
+    true_frames = _GT_CACHE[id(groundtruth)][3]
+    where = np.searchsorted(true_frames, snapshot.frames)
+    where = np.minimum(where, max(len(true_frames) - 1, 0))
+    found = (true_frames[where] == snapshot.frames) if len(true_frames) else np.zeros(
+        len(snapshot.frames), dtype=bool)
+    matched = np.flatnonzero(found).astype(np.int64)
     if not len(matched):
         return matched, Alignment(np.eye(3), np.zeros(3))
     order = np.argsort(snapshot.frames[matched], kind="stable")
@@ -455,8 +472,17 @@ def _groundtruth_positions(groundtruth: GroundTruth, frames: np.ndarray) -> np.n
         lines = {int(j): (0.5 * (np.asarray(s[0], float) + np.asarray(s[1], float)),
                           np.asarray(s[1], float) - np.asarray(s[0], float))
                  for j, s in groundtruth.lines.items()}
-        cache = _GT_CACHE[id(groundtruth)] = (groundtruth, positions, lines)
-    return np.array([cache[1][int(f)] for f in frames], dtype=float).reshape(-1, 3)
+        true_frames = np.array(sorted(positions), dtype=np.int64)
+        table = np.array([positions[int(f)] for f in true_frames], dtype=float).reshape(-1, 3)
+        cache = _GT_CACHE[id(groundtruth)] = (groundtruth, positions, lines, true_frames, table)
+    frames = np.asarray(frames, dtype=np.int64).reshape(-1)
+    if not len(frames):
+        return np.zeros((0, 3))
+    where = np.searchsorted(cache[3], frames)
+    if np.any(where >= len(cache[3])) or np.any(cache[3][np.minimum(where, len(cache[3]) - 1)]
+                                                 != frames):
+        raise KeyError("a frame without a true pose")
+    return cache[4][where]
 
 
 def _groundtruth_lines(groundtruth: GroundTruth) -> dict[int, tuple[np.ndarray, np.ndarray]]:
@@ -465,7 +491,7 @@ def _groundtruth_lines(groundtruth: GroundTruth) -> dict[int, tuple[np.ndarray, 
     return _GT_CACHE[id(groundtruth)][2]
 
 
-_GT_CACHE: dict[int, tuple[GroundTruth, dict, dict]] = {}
+_GT_CACHE: dict[int, tuple[GroundTruth, dict, dict, np.ndarray, np.ndarray]] = {}
 
 
 def _aligned_line_errors(
@@ -640,6 +666,7 @@ def frame_image(
     f = int(frame.frame)
     classes: dict[str, list] = {"inliers": [], "outliers": [], "duplicates": [], "unused": []}
     reprojections, ids, labels, weak = [], [], [], []
+    candidates: list[tuple[int, np.ndarray, int]] = []
     pose = values.atPose3(pose_key(f)) if values.exists(pose_key(f)) else None
     lm = snapshot.landmarks
     drawn = {int(j): k for k, j in enumerate(lm.line_ids.tolist())}
@@ -665,13 +692,31 @@ def frame_image(
         k = drawn.get(track_id)
         if pose is None or obs is None or k is None:
             continue
-        feet = foot_points(
-            image_line(builder.K, pose, lm.directions[k], lm.moments[k]),
-            np.asarray(segment, float),
-        )
-        if feet is not None:
-            reprojections.append(feet)
-            ids.append(track_id)
+        candidates.append((k, segment, track_id))
+    if candidates:
+        # image_line and foot_points of every candidate in one array pass
+        rows_k = np.array([k for k, _, _ in candidates], dtype=np.int64)
+        segs = np.array([seg for _, seg, _ in candidates], dtype=float).reshape(-1, 4)
+        matrix = pose.matrix()
+        rotation, t = matrix[:3, :3], matrix[:3, 3]
+        d, m = lm.directions[rows_k], lm.moments[rows_k]
+        m_camera = (np.asarray(m, float) - np.cross(t, np.asarray(d, float))) @ rotation
+        image_lines = np.linalg.solve(builder.K.T, m_camera.T).T
+        norm2 = image_lines[:, 0] ** 2 + image_lines[:, 1] ** 2
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            ok = np.isfinite(norm2) & (norm2 >= 1e-300)
+            safe = np.where(ok, norm2, 1.0)
+            feet = np.empty_like(segs)
+            for c in (0, 2):
+                x, y = segs[:, c], segs[:, c + 1]
+                s = (image_lines[:, 0] * x + image_lines[:, 1] * y + image_lines[:, 2]) / safe
+                feet[:, c] = x - s * image_lines[:, 0]
+                feet[:, c + 1] = y - s * image_lines[:, 1]
+        ok &= np.all(np.isfinite(feet), axis=1)
+        for i in np.flatnonzero(ok).tolist():
+            k = int(rows_k[i])
+            reprojections.append(feet[i])
+            ids.append(candidates[i][2])
             labels.append(line_labels[k])
             weak.append(bool(is_weak[k]))
 
@@ -780,18 +825,20 @@ def drawn_lines_of(
     colours = ramp_colours(values, full_scale)
     ramps = np.clip(np.asarray(values, dtype=float) / full_scale, 0.0, 1.0)
     out = {}
+    colour_rows = [tuple(c) for c in colours.tolist()]
+    ramp_list = ramps.tolist()
+    ends = lm.endpoints_world
     for k, (line_id, quality, in_graph) in enumerate(
         zip(lm.line_ids.tolist(), lm.quality, lm.in_graph.tolist(), strict=True)
     ):
-        weak = quality == WEAK
-        if weak:
+        if quality == WEAK:
             entity, radius, colour, ramp = LINES_WEAK, RADIUS_THIN, COLOUR_WEAK, math.nan
         else:
             entity = LINES_ESTIMATE if in_graph else LINES_LINE_ONLY
             radius = RADIUS_LANDMARK if in_graph else RADIUS_THIN
-            colour, ramp = tuple(int(c) for c in colours[k]), float(ramps[k])
-        out[int(line_id)] = DrawnLine(entity, lm.endpoints_world[k], colour, ramp,
-                                      line_label(line_id, quality, in_graph), radius)
+            colour, ramp = colour_rows[k], ramp_list[k]
+        out[line_id] = DrawnLine(entity, ends[k], colour, ramp,
+                                 f"{line_id} {quality} {line_kind(in_graph)}", radius)
     return out
 
 
@@ -813,6 +860,7 @@ class _LineLogger:
 
     def update(self, lines: Mapping[int, DrawnLine], thresholds: Thresholds) -> int:
         dirty: set[str] = set()
+        same: list[tuple[int, DrawnLine, DrawnLine]] = []
         for line_id, new in lines.items():
             old = self.logged.get(line_id)
             if old is None:
@@ -820,10 +868,48 @@ class _LineLogger:
             elif old.entity != new.entity or old.label != new.label:
                 dirty.add(line_bucket(old.entity, line_id))
                 dirty.add(line_bucket(new.entity, line_id))
-            elif old.differs(new, thresholds):
-                dirty.add(line_bucket(new.entity, line_id))
+            elif old is not new:
+                same.append((line_id, old, new))
+        for line_id, new in self._moved(same, thresholds):
+            dirty.add(line_bucket(new.entity, line_id))
         for line_id in [j for j in self.logged if j not in lines]:
             dirty.add(line_bucket(self.logged.pop(line_id).entity, line_id))
+        return self._log(lines, dirty)
+
+    @staticmethod
+    def _moved(same, thresholds: Thresholds):
+        """Return the ``(id, new)`` of ``same`` whose new line differs from the logged one.
+
+        One array pass over the strips and ramps (a per-line ``differs`` was 5 µs × lines per
+        frame); lines whose colour is not a ramp take ``differs`` itself.
+        """
+        if not same:
+            return []
+        old_strips = np.array([old.strip for _, old, _ in same], dtype=float)
+        new_strips = np.array([new.strip for _, _, new in same], dtype=float)
+        gap = np.abs(new_strips - old_strips).reshape(len(same), -1).max(axis=1)
+        # as DrawnLine.differs: exact, any change (NaN included); else beyond the threshold
+        moved = gap > thresholds.position_m if thresholds.position_m > 0 else ~(gap == 0)
+        old_ramp = np.array([old.ramp for _, old, _ in same], dtype=float)
+        new_ramp = np.array([new.ramp for _, _, new in same], dtype=float)
+        plain = np.isnan(old_ramp) | np.isnan(new_ramp)
+        if thresholds.colour_step > 0:
+            with np.errstate(invalid="ignore"):
+                moved |= ~plain & (np.abs(new_ramp - old_ramp) > thresholds.colour_step)
+            exact_colour = plain
+        else:
+            exact_colour = np.ones(len(same), dtype=bool)
+        out = []
+        for k in np.flatnonzero(~moved & exact_colour).tolist():
+            _, old, new = same[k]
+            if old.differs(new, thresholds):
+                moved[k] = True
+        for k in np.flatnonzero(moved).tolist():
+            out.append((same[k][0], same[k][2]))
+        return out
+
+    def _log(self, lines: Mapping[int, DrawnLine], dirty: set[str]) -> int:
+        rr, rec = self._recorder._rr, self._recorder.rec
         if not dirty:
             return 0
         content: dict[str, list[tuple[int, DrawnLine]]] = defaultdict(list)
@@ -831,17 +917,18 @@ class _LineLogger:
             bucket = line_bucket(new.entity, line_id)
             if bucket in dirty:
                 content[bucket].append((line_id, new))
-        rr, rec = self._recorder._rr, self._recorder.rec
         for bucket in sorted(dirty):
             members = sorted(content.get(bucket, []), key=lambda item: item[0])
             if not members:
                 rec.log(bucket, rr.Clear(recursive=False))
                 continue
+            # numpy arrays, not lists of rows: Rerun converts them in one go (0.27 ms against
+            # 0.87 ms per bucket of 20 lines)
             rec.log(
                 bucket,
                 rr.LineStrips3D(
-                    [line.strip for _, line in members],
-                    colors=[line.colour for _, line in members],
+                    np.array([line.strip for _, line in members], dtype=np.float32),
+                    colors=np.array([line.colour for _, line in members], dtype=np.uint8),
                     labels=[line.label for _, line in members],
                     show_labels=False,
                     radii=rr.Radius.ui_points(members[0][1].radius),
@@ -888,7 +975,8 @@ class _StripLogger:
             if len(part) == 1:
                 part = np.vstack([part, part])
             rec.log(trajectory_chunk(self.entity, c),
-                    rr.LineStrips3D([part], colors=[self.colour]))
+                    rr.LineStrips3D(part[None].astype(np.float32),
+                                    colors=np.array([self.colour], dtype=np.uint8)))
         for c in range(chunks, self.chunks):
             rec.log(trajectory_chunk(self.entity, c), rr.Clear(recursive=False))
         self.logged = positions.copy()
@@ -965,6 +1053,9 @@ class RerunRecorder:
         self.messages: list[str] = []
         self._strip_loggers: dict[str, _StripLogger] = {}
         self._line_logger = _LineLogger(self)
+        #: image entities whose last row is a Clear on the current timeline (not cleared again)
+        self._image_cleared: set[str] = set()
+        self._last_frame: int | None = None
         self.spawned = False
         # A file alone needs no low latency: rows are batched into chunks for 5 s (each chunk
         # costs its own schema in the file: at the default 0.2 s tick, most of a replay's bytes)
@@ -1035,12 +1126,17 @@ class RerunRecorder:
 
     def set_frame(self, frame: int, stamp: float | None = None) -> None:
         """Set the ``frame`` timeline (and ``stamp``, seconds, when given)."""
+        if self._last_frame is None or int(frame) <= self._last_frame:
+            self._image_cleared.clear()  # not a step forward: clear again when empty
+        self._last_frame = int(frame)
         self.rec.set_time(FRAME_TIMELINE, sequence=int(frame))
         if stamp is not None and math.isfinite(stamp):
             self.rec.set_time("stamp", duration=float(stamp))
 
     def set_iteration(self, iteration: int) -> None:
         """Set the ``iteration`` timeline."""
+        self._image_cleared.clear()
+        self._last_frame = None
         self.rec.set_time(ITERATION_TIMELINE, sequence=int(iteration))
 
     # -- static content --------------------------------------------------------------------------
@@ -1171,19 +1267,27 @@ class RerunRecorder:
             (REPROJECTIONS, image.reprojections_px, reprojection_colours, reprojection_labels),
         ):
             if len(rows):
+                # one (n, 2, 2) array and (n, 3) colours: Rerun converts arrays in one go
+                # (0.17 ms against 1.2 ms for a list of 40 strips)
                 strips = (rows.reshape(-1, 2, 2) + PIXEL_CENTRE_OFFSET_PX).astype(np.float32)
+                colour_rows = np.array(colours, dtype=np.uint8).reshape(-1, 3)
+                if len(colour_rows) != len(rows):
+                    colour_rows = np.repeat(colour_rows[:1], len(rows), axis=0)
                 self.rec.log(
                     entity,
                     rr.LineStrips2D(
-                        list(strips),
-                        colors=[colours] * len(rows) if isinstance(colours, tuple) else colours,
+                        strips,
+                        colors=colour_rows,
                         labels=labels,
                         show_labels=False,
                         radii=rr.Radius.ui_points(1.5),
                     ),
                 )
-            else:
+                self._image_cleared.discard(entity)
+            elif entity not in self._image_cleared:
+                # already cleared: latest-at keeps showing nothing, no row needed
                 self.rec.log(entity, rr.Clear(recursive=False))
+                self._image_cleared.add(entity)
 
     def log_scalar(self, name: str, value: float) -> None:
         """One point of plot ``plots/<name>`` (skipped when not finite)."""
@@ -1304,6 +1408,8 @@ class IncrementalMap:
         lines: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         changed: list[int] = []
         reestimate: list[int] = []
+        keep: dict[int, int] = {}
+        exact_residuals = self.thresholds.position_m <= 0
         for line_id in builder.landmarks():
             u_key, w_key = line_u_key(line_id), line_w_key(line_id)
             if not values.exists(u_key) or not values.exists(w_key):
@@ -1317,6 +1423,10 @@ class IncrementalMap:
                 continue
             observations = tuple(track.observations_in(active))
             appended = observations[: len(cache.observations)] == cache.observations
+            if appended and cache.pairs == len(cache.observations) and exact_residuals is False:
+                # only new views: the old ones' residuals are kept as of their last re-make,
+                # the new ones' added (a line seen again moves by far less than its residuals)
+                keep[line_id] = cache.pairs
             cache.signature, cache.observations = signature, observations
             cache.view_rows = np.array(
                 [self._row_of[track.frames[k]] for k in observations], dtype=np.int64
@@ -1348,7 +1458,7 @@ class IncrementalMap:
             )
             cache.estimate_active = len(cache.observations)
         self.reestimated += len(reestimate)
-        self._refresh(changed, lines, values, positions)
+        self._refresh(changed, lines, values, positions, keep)
         return self._snapshot(frames, positions, rotations, lines)
 
     def _follow(self, candidates, current, lines, positions, changed, reestimate) -> None:
@@ -1382,15 +1492,20 @@ class IncrementalMap:
             else:
                 current[line_id].extent = foot[k]
 
-    def _refresh(self, changed, lines, values, positions) -> None:
-        """Re-make the extents and residuals of the ``changed`` landmarks."""
+    def _refresh(self, changed, lines, values, positions, keep=None) -> None:
+        """Re-make the extents and residuals of the ``changed`` landmarks.
+
+        ``keep[line_id] = k``: the residuals of its first ``k`` observations are kept (only new
+        views were added), those of the others are made.
+        """
+        keep = {} if keep is None else keep
         builder = self.builder
         self.recomputed += len(changed)
         entries, owners = [], []
         pairs: list[tuple[int, int]] = []
         for line_id in changed:
             cache = self.lines[line_id]
-            pairs.extend((line_id, k) for k in cache.observations)
+            pairs.extend((line_id, k) for k in cache.observations[keep.get(line_id, 0):])
             cache.extent = None
             if cache.estimate is None or len(cache.observations) < 2:
                 continue
@@ -1412,9 +1527,11 @@ class IncrementalMap:
             index = 0
             for line_id in changed:
                 cache = self.lines[line_id]
-                count = len(cache.observations)
-                cache.squared_px2 = float(np.sum(squared[index: index + count]))
-                cache.pairs = count
+                start = keep.get(line_id, 0)
+                count = len(cache.observations) - start
+                kept = cache.squared_px2 if start else 0.0
+                cache.squared_px2 = kept + float(np.sum(squared[index: index + count]))
+                cache.pairs = start + count
                 index += count
 
     def _snapshot(self, frames, positions, rotations, lines) -> MapSnapshot:
