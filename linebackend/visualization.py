@@ -768,6 +768,9 @@ EXACT = Thresholds()
 VISIBLE_THRESHOLD_M = 0.005
 #: ... and a line's colour once its quantity moved by more than this fraction of the scale.
 VISIBLE_COLOUR_STEP = 0.05
+#: Plot points of the frame timeline buffered per plot before they are sent as one column
+#: (when only saving a file; a viewer gets every point as it is made).
+SCALAR_COLUMN_ROWS = 512
 #: Camera centres per trajectory chunk entity (``world/trajectory/<name>/<c>``).
 TRAJECTORY_CHUNK_POSES = 64
 #: Line ids per line bucket entity (``world/lines/<class>/<id // LINE_BUCKET_IDS>``).
@@ -1056,6 +1059,11 @@ class RerunRecorder:
         #: image entities whose last row is a Clear on the current timeline (not cleared again)
         self._image_cleared: set[str] = set()
         self._last_frame: int | None = None
+        self._stamp: float | None = None
+        #: plot points of the frame timeline not sent yet: {name: [(frame, stamp, value)]}
+        #: (a file only: sent as columns, one call per plot, instead of one log per point)
+        self._scalar_rows: dict[str, list[tuple[int, float | None, float]]] = defaultdict(list)
+        self._buffer_scalars = not spawn
         self.spawned = False
         # A file alone needs no low latency: rows are batched into chunks for 5 s (each chunk
         # costs its own schema in the file: at the default 0.2 s tick, most of a replay's bytes)
@@ -1106,6 +1114,7 @@ class RerunRecorder:
 
     def close(self) -> Path | None:
         """Flush, close the sinks and move the recording into place; returns its path."""
+        self.flush_scalars()
         self.rec.flush()
         self.rec.disconnect()
         if self._tmp is not None and self.path is not None:
@@ -1131,10 +1140,12 @@ class RerunRecorder:
         self._last_frame = int(frame)
         self.rec.set_time(FRAME_TIMELINE, sequence=int(frame))
         if stamp is not None and math.isfinite(stamp):
+            self._stamp = float(stamp)
             self.rec.set_time("stamp", duration=float(stamp))
 
     def set_iteration(self, iteration: int) -> None:
         """Set the ``iteration`` timeline."""
+        self.flush_scalars()
         self._image_cleared.clear()
         self._last_frame = None
         self.rec.set_time(ITERATION_TIMELINE, sequence=int(iteration))
@@ -1293,8 +1304,32 @@ class RerunRecorder:
         """One point of plot ``plots/<name>`` (skipped when not finite)."""
         if name not in PLOT_NAMES:
             raise ValueError(f"unknown plot {name!r}")
-        if value is not None and math.isfinite(float(value)):
+        if value is None or not math.isfinite(float(value)):
+            return
+        if self._buffer_scalars and self._last_frame is not None:
+            self._scalar_rows[name].append((self._last_frame, self._stamp, float(value)))
+            if len(self._scalar_rows[name]) >= SCALAR_COLUMN_ROWS:
+                self.flush_scalars()
+        else:
             self.rec.log(f"{PLOTS}/{name}", self._rr.Scalars(float(value)))
+
+    def flush_scalars(self) -> None:
+        """Send the buffered plot points as columns (frame and stamp timelines)."""
+        rr = self._rr
+        for name, rows in self._scalar_rows.items():
+            if not rows:
+                continue
+            for with_stamp in (True, False):
+                part = [r for r in rows if (r[1] is not None) == with_stamp]
+                if not part:
+                    continue
+                indexes = [rr.TimeColumn(FRAME_TIMELINE, sequence=[r[0] for r in part])]
+                if with_stamp:
+                    indexes.append(rr.TimeColumn("stamp", duration=[r[1] for r in part]))
+                rr.send_columns(f"{PLOTS}/{name}", indexes=indexes,
+                                columns=rr.Scalars.columns(scalars=[r[2] for r in part]),
+                                recording=self.rec)
+        self._scalar_rows.clear()
 
     def log_accuracy(self, snapshot: MapSnapshot, groundtruth: GroundTruth) -> None:
         """ATE and line errors of ``snapshot`` against the truth (:func:`accuracy_metrics`)."""
