@@ -206,8 +206,8 @@ class GraphConfig:
     #: line is a fair solve) is retried on growth only when the predicted uncertainty of all
     #: its views at that candidate passes the gates scaled by this factor (slack for the new
     #: solve moving the line); blind retries, without the prediction, when it doubled since.
-    #: Measured, warehouse 360 frames: 1294 → ... attempts, 84 % of them repeated failures of
-    #: ``uncertain``/``degenerate`` tracks at 2.4–8 ms each; see docs/backend.md.
+    #: Measured, warehouse 360 frames: 1294 → ≈ 830 attempts (84 % of them had been repeated
+    #: failures of ``uncertain``/``degenerate`` tracks, 2.4–8 ms each); see docs/backend.md.
     growth_retry_slack: float = 1.25
     #: Segments farther than this outside the image (px) are skipped and counted.
     max_outside_px: float = 50.0
@@ -683,8 +683,10 @@ class GraphBuilder:
         """Whether a pending track should be tried now: its information has grown enough.
 
         At ``min_views`` distinct frames; then when it grew by :attr:`GraphConfig.retry_growth`
-        since the last attempt; and, between those, when the uncertainty of *all* its views at
-        its candidate line (the last attempt's) passes the gates scaled by
+        since the last attempt — for a track whose last attempt was *uncertain* or *degenerate*
+        only if the prediction below passes the gates × :attr:`GraphConfig.growth_retry_slack`,
+        or when it doubled; and, between those, when the uncertainty of *all* its views at its
+        candidate line (the last attempt's) passes the gates scaled by
         :attr:`GraphConfig.information_retry_margin` — a revisit that adds parallax — checked
         (no solve) each time it grew by :attr:`GraphConfig.information_check_growth`.
         """
