@@ -502,6 +502,19 @@ def _aligned_line_errors(
     :func:`linebackend.evaluation.line_errors` vectorised (same formulas: the estimate mapped
     by ``alignment``, ``atan2(|a × b|, |a · b|)``, ``|x × d̂ − m̂|``).
     """
+    last = _ALIGNMENT_CACHE.get("errors")
+    if (last is not None and last[0] is lm and last[1] is groundtruth
+            and last[2] is alignment):
+        # the colours and the accuracy plots of one snapshot: made once (copies returned)
+        return last[3][0].copy(), last[3][1].copy()
+    result = _line_errors_of(lm, groundtruth, alignment)
+    _ALIGNMENT_CACHE["errors"] = (lm, groundtruth, alignment, result)
+    return result[0].copy(), result[1].copy()
+
+
+def _line_errors_of(
+    lm: LandmarkSnapshot, groundtruth: GroundTruth, alignment: Alignment
+) -> tuple[np.ndarray, np.ndarray]:
     n = len(lm.line_ids)
     angles, distances = np.full(n, math.nan), np.full(n, math.nan)
     truth = _groundtruth_lines(groundtruth)
