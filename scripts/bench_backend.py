@@ -211,13 +211,14 @@ def main() -> None:
             mirror(*update)
         mirrored = len(updates)
     # -- the end of the run: the line run's final convergence, the mirror's final estimate
+    steps_stages = runner.stage_seconds()  # before finish(): its triangulation attempts apart
     t_finish = time.perf_counter()
     runner.finish()
     line_finish = time.perf_counter() - t_finish
     t_estimate = time.perf_counter()
     mirrors["point"].isam.calculateEstimate()
     point_estimate = time.perf_counter() - t_estimate
-    stages = runner.stage_seconds()
+    stages = steps_stages
     line_update = [u.update_seconds for u in runner.updates]
     line_step = [u.step_seconds for u in runner.updates]
     line_full = sum(u.full_relinearisation for u in runner.updates)
