@@ -45,6 +45,9 @@ class BatchConfig:
     #: angle 0.236° vs 0.240°, coverage and outliers equal).
     relative_error_tol: float = 1e-5
     absolute_error_tol: float = 1.0
+    #: ... the absolute tolerance only once a step moves no pose by more than this (as the
+    #: iSAM2 mode's ``final_pose_step_tol``)
+    pose_step_tol: float = 1e-4
     #: see :class:`linebackend.levenberg_marquardt.LMParams`
     lambda_schedule: str = "nielsen"
     diagonal_damping: bool = True
@@ -82,8 +85,15 @@ def active_graph(builder: GraphBuilder) -> gtsam.NonlinearFactorGraph:
     return graph
 
 
-def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None):
+def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, frames=()):
     """LM (:mod:`linebackend.levenberg_marquardt`); appends the cost after every iteration."""
+    pose_keys = [pose_key(f) for f in frames]
+
+    def poses_settled(delta: gtsam.VectorValues) -> bool:
+        tol = config.pose_step_tol
+        return all(not delta.exists(k) or float(np.max(np.abs(delta.at(k)))) <= tol
+                   for k in pose_keys)
+
     result = levenberg_marquardt(
         graph,
         initial,
@@ -96,6 +106,7 @@ def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None):
         ),
         on_iteration=on_iteration,
         frozen=frozen,
+        step_converged=poses_settled,
     )
     costs.extend(result.costs)
     return result.values, result.iterations
@@ -164,7 +175,7 @@ def run_batch(
             initial_error = float(graph.error(values))
             costs.append(initial_error)
         estimate, its = _optimise(graph, values, config, costs, on_iteration,
-                                  builder.batch.frozen)
+                                  builder.batch.frozen, builder.frames)
         iterations += its
         if round_index == config.outlier_rounds:
             break

@@ -207,8 +207,11 @@ class GraphConfig:
     #: its views at that candidate passes the gates scaled by this factor (slack for the new
     #: solve moving the line); blind retries, without the prediction, when it doubled since.
     #: Measured, warehouse 360 frames: 1294 → ≈ 830 attempts (84 % of them had been repeated
-    #: failures of ``uncertain``/``degenerate`` tracks, 2.4–8 ms each); see docs/backend.md.
-    growth_retry_slack: float = 1.25
+    #: failures of ``uncertain``/``degenerate`` tracks, 2.4–8 ms each). ``None`` (default):
+    #: off, blind retries on growth — the rule cost accuracy: room 60 frames (5 % wrong
+    #: associations) ATE 1.90 → 2.45 cm, room 15 frames noise-free 0.12 → 0.63 mm, larger
+    #: extents of line-only lines in 9 of 20 regression cases (timing of initialisations).
+    growth_retry_slack: float | None = None
     #: Segments farther than this outside the image (px) are skipped and counted.
     max_outside_px: float = 50.0
     #: A pending track gets a line-only estimate in the map (flagged weak when over the gates)
@@ -402,7 +405,7 @@ class GraphBuilder:
             max_direction_sigma_deg=margin * self._triangulation.max_direction_sigma_deg,
             max_position_sigma_ratio=margin * self._triangulation.max_position_sigma_ratio,
         )
-        slack = config.growth_retry_slack
+        slack = config.growth_retry_slack if config.growth_retry_slack is not None else 1.0
         self._growth_gates = dataclasses.replace(
             self._triangulation,
             max_direction_sigma_deg=slack * self._triangulation.max_direction_sigma_deg,
@@ -683,10 +686,10 @@ class GraphBuilder:
         """Whether a pending track should be tried now: its information has grown enough.
 
         At ``min_views`` distinct frames; then when it grew by :attr:`GraphConfig.retry_growth`
-        since the last attempt — for a track whose last attempt was *uncertain* or *degenerate*
-        only if the prediction below passes the gates × :attr:`GraphConfig.growth_retry_slack`,
-        or when it doubled; and, between those, when the uncertainty of *all* its views at its
-        candidate line (the last attempt's) passes the gates scaled by
+        since the last attempt — with :attr:`GraphConfig.growth_retry_slack` set, for a track
+        whose last attempt was *uncertain* or *degenerate* only if the prediction below passes
+        the gates × that slack, or when it doubled; and, between those, when the uncertainty
+        of *all* its views at its candidate line (the last attempt's) passes the gates scaled by
         :attr:`GraphConfig.information_retry_margin` — a revisit that adds parallax — checked
         (no solve) each time it grew by :attr:`GraphConfig.information_check_growth`.
         """
@@ -697,8 +700,9 @@ class GraphBuilder:
         if last == 0:
             return True
         grown = n >= last + max(1, math.ceil(self.config.retry_growth * last))
-        determined = track.candidate is not None and track.reason in (
-            TrackReason.UNCERTAIN, TrackReason.DEGENERATE)
+        determined = self.config.growth_retry_slack is not None and (
+            track.candidate is not None
+            and track.reason in (TrackReason.UNCERTAIN, TrackReason.DEGENERATE))
         if grown and (not determined or n >= 2 * last):
             return True
         if track.candidate is None:

@@ -48,7 +48,7 @@ import gtsam
 import numpy as np
 
 from linebackend.errors import LineBackendError
-from linebackend.factors.keys import copy_value, line_u_key, line_w_key, values_subset
+from linebackend.factors.keys import copy_value, line_u_key, line_w_key, pose_key, values_subset
 from linebackend.graph import CHI2_2DOF, GraphBuilder
 from linebackend.levenberg_marquardt import LMParams, is_indeterminant, levenberg_marquardt
 from linebackend.tracks import TrackReason, TrackState
@@ -107,15 +107,25 @@ class IsamConfig:
     #: frames: the relative tolerance alone let LM crawl 30 iterations for a cost change of
     #: 0.3 %, the χ² of 18 in ~12 k residuals.)
     final_absolute_tol: float = 1.0
+    #: ... but only once the step moves no pose by more than this (rad and m, the largest
+    #: tangent component): measured, room 60 frames, 5 % wrong associations, the absolute
+    #: tolerance alone stopped LM while the trajectory still moved (ATE 1.90 cm instead of
+    #: 1.72 cm at the optimum).
+    final_pose_step_tol: float = 1e-4
     #: λ schedule of the final LM (see :class:`LMParams`): Nielsen's does not alternate
     #: between rejected undamped and accepted damped steps (measured: half the solves).
-    final_lambda_schedule: str = "nielsen"
+    #: ``None``: GTSAM's ("fixed") for a log weighted with the tiny σ floor (σ = 0), where
+    #: Nielsen's stopped in a worse optimum (measured, noise-free corridor 40 frames: ATE
+    #: 0.44 m instead of 2.9 cm), else Nielsen's.
+    final_lambda_schedule: str | None = None
     #: Undamped Gauss–Newton polishing steps after each final LM (each a fresh ISAM2 over the
-    #: whole graph). Off: with Nielsen's λ schedule they no longer gain anything (measured,
-    #: warehouse 360 frames: the first round's step left the cost unchanged, the later rounds'
-    #: raised it 3× and were rejected; 0.3–0.8 s each), and without them :meth:`finish`
-    #: rebuilds no ISAM2 at all.
-    final_gauss_newton_steps: int = 0
+    #: whole graph). ``None``: 3 for a log weighted with the tiny σ floor (σ = 0: exact
+    #: segments), where they converge quadratically to the exact optimum (the noise-free room
+    #: test needs Sim(3) ATE < 1e-6 m: 1.2e-6 without them), else 0: on noisy logs they gain
+    #: nothing after Nielsen's LM (measured, warehouse 360 frames: the first round's step left
+    #: the cost unchanged, the later rounds' raised it 3× and were rejected; 0.3–0.8 s each),
+    #: and without them :meth:`finish` rebuilds no ISAM2.
+    final_gauss_newton_steps: int | None = None
     final_diagonal_damping: bool = True
     final_gate_rounds: int = 2
     outlier_gate: bool = True
@@ -261,6 +271,8 @@ class IsamRunner:
         #: as the frame steps made it, :attr:`estimate` is the converged one)
         self._finishing = False
         self._finished = False
+        #: in finish(): whether the ISAM2 was rebuilt at the current estimate (polish steps)
+        self._isam_at_estimate = False
         #: Time (s) of the χ² gates of the frame steps, and of :meth:`finish`.
         self.gate_seconds = 0.0
         self.finish_seconds = 0.0
@@ -426,12 +438,14 @@ class IsamRunner:
         params = LMParams(
             max_iterations=self.config.final_relinearizations,
             relative_error_tol=self.config.final_relative_tol,
-            absolute_error_tol=self.config.final_absolute_tol,
+            absolute_error_tol=self._absolute_tol(),
             diagonal_damping=self.config.final_diagonal_damping,
-            lambda_schedule=self.config.final_lambda_schedule,
+            lambda_schedule=self.config.final_lambda_schedule or (
+                "fixed" if self._stiff else "nielsen"),
         )
         try:
-            lm = levenberg_marquardt(graph, values, params, frozen=self.builder.batch.frozen)
+            lm = levenberg_marquardt(graph, values, params, frozen=self.builder.batch.frozen,
+                                     step_converged=self._poses_settled)
         except RuntimeError as exc:
             if not is_indeterminant(exc):
                 raise
@@ -445,10 +459,14 @@ class IsamRunner:
         # (measured: the scale of the map, fixed by the odometry alone). A step that raises the
         # cost is not taken.
         self.estimate = optimum
-        if self.config.final_gauss_newton_steps <= 0:
+        self._isam_at_estimate = False
+        steps = self.config.final_gauss_newton_steps
+        if steps is None:
+            steps = 3 if self._stiff else 0
+        if steps <= 0:
             return
         cost = float(graph.error(optimum))
-        for _ in range(self.config.final_gauss_newton_steps):
+        for _ in range(steps):
             self._rebuild_recovering(self.estimate)
             candidate = self.isam.calculateEstimate()
             new_cost = float(self._active_graph().error(candidate))
@@ -460,6 +478,28 @@ class IsamRunner:
             if improvement <= self.config.final_relative_tol * cost:
                 break
         self._rebuild_recovering(self.estimate)
+        self._isam_at_estimate = True
+
+    def _absolute_tol(self) -> float:
+        """``final_absolute_tol`` in the cost's own units.
+
+        The tolerance is a χ² at the gate σ; a log weighted with the tiny σ floor (σ = 0) has
+        costs (gate σ / factor σ)² larger, so the tolerance shrinks by that factor (measured,
+        noise-free room: unscaled, LM stopped at Sim(3) ATE 1.2e-6 m instead of 4.9e-8 m).
+        """
+        tol = self.config.final_absolute_tol
+        if self._stiff:
+            tol *= (self.builder.pixel_sigma / self.builder.gate_sigma) ** 2
+        return tol
+
+    def _poses_settled(self, delta: gtsam.VectorValues) -> bool:
+        """Whether an LM step moved no pose by more than ``final_pose_step_tol``."""
+        tol = self.config.final_pose_step_tol
+        for frame in self.builder.frames:
+            key = pose_key(frame)
+            if delta.exists(key) and float(np.max(np.abs(delta.at(key)))) > tol:
+                return False
+        return True
 
     def _rebuild_recovering(self, estimate: gtsam.Values) -> gtsam.NonlinearFactorGraph:
         try:
@@ -654,10 +694,10 @@ class IsamRunner:
                 if builder.tracks[line_id].active_count() < need:
                     self._demote(line_id, TrackReason.LOST_SUPPORT)
                     demoted = True
-        if demoted and not self._finishing:
+        if demoted and (not self._finishing or self._isam_at_estimate):
             self._flush_removals()
-        elif demoted:  # in finish(): the next round's graph holds the active factors only
-            self._pending_removals = []
+        elif demoted:  # in finish() without polish the ISAM2 is stale: the next round's graph
+            self._pending_removals = []  # holds the active factors only
         if readmit:
             self._readmit_fitting(near=near)
 

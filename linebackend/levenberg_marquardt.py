@@ -105,6 +105,7 @@ def levenberg_marquardt(
     params: LMParams = LMParams(),  # noqa: B008 - frozen dataclass
     on_iteration: Callable[[gtsam.Values], None] | None = None,
     frozen: Callable[[gtsam.Values], AbstractContextManager] | None = None,
+    step_converged: Callable[[gtsam.VectorValues], bool] | None = None,
 ) -> LMResult:
     """Minimise ``graph.error`` from ``initial`` (see the module docstring).
 
@@ -112,6 +113,10 @@ def levenberg_marquardt(
     modified; the result's values hold exactly the keys of ``initial``. ``frozen(values)``, if
     given, wraps every evaluation of the graph at ``values`` (which is not modified meanwhile),
     e.g. :meth:`linebackend.factors.line_reprojection.LineReprojectionBatch.frozen`.
+    ``step_converged(delta)``, if given, must also hold for the absolute tolerance to stop LM
+    (e.g. the poses no longer move: a cost that decreases slowly while the trajectory still
+    moves along a weakly constrained direction is not converged); the relative tolerance
+    stops it regardless.
     """
     if frozen is None:
         frozen = _not_frozen
@@ -186,8 +191,9 @@ def levenberg_marquardt(
         if on_iteration is not None:
             on_iteration(values)
         decrease = previous - error
-        if error <= 0.0 or decrease <= params.absolute_error_tol or (
-                decrease <= params.relative_error_tol * previous):
+        small = decrease <= params.absolute_error_tol and (
+            step_converged is None or step_converged(delta))
+        if error <= 0.0 or small or decrease <= params.relative_error_tol * previous:
             result.values, result.error, result.stop = values, error, "converged"
             return result
     result.values, result.error, result.stop = values, error, "max_iterations"
