@@ -113,8 +113,14 @@ NOMINAL_PIXEL_SIGMA = 1.0
 #: Smallest pixel σ of the line factors (a log with σ = 0 gets this). With exact segments and
 #: noisy odometry the optimum departs from the truth by ∝ σ² (the odometry pulls against the
 #: lines): measured on the room scene (30 frames), Sim(3)-ATE 1.3e-4 m at 0.05 px, 5e-8 m at
-#: 1e-3 px.
-MIN_PIXEL_SIGMA = 1e-3
+#: 1e-3 px. Too small a σ makes the online problem too stiff: at 1e-3 px the line factors
+#: outweigh 1 cm odometry by ~10⁶, iSAM2's undamped Gauss–Newton steps then leap along the
+#: directions the few views of a young map hardly fix (noise-free corridor, 40 frames, seed 3:
+#: a 0.7 m pose error at frame 6, the final ATE 2.6 m; seeds 3 and 4 broke, estimable coverage
+#: 90-93 %). Measured over the five regression seeds at 1e-2 px: corridor ATE 0.5-2.5 cm,
+#: coverage 100 % in every seed; room ATE 0.13-11 mm (at 1e-3: 0.33-11 mm), angle medians
+#: ≤ 7e-5°.
+MIN_PIXEL_SIGMA = 1e-2
 
 #: χ² quantiles with 2 degrees of freedom, for the outlier gate.
 CHI2_2DOF = {0.95: 5.991, 0.99: 9.210, 0.995: 10.597, 0.999: 13.816}

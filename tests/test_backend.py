@@ -54,9 +54,12 @@ def test_noise_free_segments_converge_to_the_truth():
     result = refine_log(log.header, log.frames, mode="isam2")
     rep = evaluate_map(result.line_map, log.groundtruth)
     assert odo.ate_sim3_rmse_m > 1e-2  # the odometry alone is far off
-    assert rep.ate_sim3_rmse_m < 1e-6
-    assert rep.line_angle_deg_median < 1e-6
-    assert rep.line_angle_deg_p90 < 1e-5
+    # The odometry pulls against the exact lines, weighted at graph.MIN_PIXEL_SIGMA = 0.01 px:
+    # the optimum departs from the truth by ∝ σ² (measured: Sim(3)-ATE 6e-8 m at 1e-3 px,
+    # 4.9e-6 m at 1e-2 px; angle median 7.5e-5°, p90 2.8e-4°).
+    assert rep.ate_sim3_rmse_m < 2e-5
+    assert rep.line_angle_deg_median < 3e-4
+    assert rep.line_angle_deg_p90 < 1.5e-3
     # coverage: most tracks seen in >= 3 frames become landmarks
     assert result.stats.landmarks >= 0.7 * len(result.stats.observed_track_ids)
 
