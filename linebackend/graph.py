@@ -85,12 +85,14 @@ from linebackend.tracks import (
     TrackState,
 )
 from linebackend.triangulation import (
+    MAX_LINEARISATION_ASYMMETRY,
     LineUncertainty,
     TriangulationConfig,
     TriangulationStatus,
     consensus_inliers,
     line_reprojection_errors,
     line_uncertainty,
+    linearisation_asymmetry,
     refine_line,
     reprojection_errors_px,
     triangulate_line,
@@ -307,7 +309,8 @@ class LineEstimate:
 
     ``d`` unit direction, ``m = p × d``; ``observations`` the indices of the track's
     observations it uses; ``uncertainty`` its first-order uncertainty from their information.
-    ``quality`` is ``"good"`` (passes the initialisation's uncertainty gates) or ``"weak"``.
+    ``quality`` is ``"good"`` (passes the initialisation's uncertainty gates, and its linearised
+    uncertainty holds: :meth:`GraphBuilder._quality`) or ``"weak"``.
     """
 
     line_id: int
@@ -1117,7 +1120,19 @@ class GraphBuilder:
         u = line_uncertainty(self.K, R, t, segments, *line, self._triangulation.pixel_sigma)
         status = uncertainty_status(u, self._triangulation)
         return LineEstimate(line_id, line[0], line[1], tuple(obs), u,
-                            GOOD if status is TriangulationStatus.OK else WEAK)
+                            self._quality(status, R, t, segments, *line))
+
+    def _quality(self, status: TriangulationStatus, R, t, segments, d, m) -> str:  # noqa: N803
+        """GOOD when within the gates and the linearised uncertainty holds, else WEAK.
+
+        The uncertainty holds when the cost around the line is close to the quadratic it
+        assumes (:func:`~linebackend.triangulation.linearisation_asymmetry` at most
+        :data:`~linebackend.triangulation.MAX_LINEARISATION_ASYMMETRY`).
+        """
+        if status is not TriangulationStatus.OK:
+            return WEAK
+        asymmetry = linearisation_asymmetry(self.K, R, t, segments, d, m)
+        return GOOD if asymmetry <= MAX_LINEARISATION_ASYMMETRY else WEAK
 
     def line_only_estimates(self, estimate: gtsam.Values) -> dict[int, LineEstimate]:
         """Every pending track a line at the poses of ``estimate``, if its views support one.
@@ -1172,7 +1187,7 @@ class GraphBuilder:
             status = uncertainty_status(u, self._triangulation)
             out[track.line_id] = LineEstimate(
                 track.line_id, result.direction, result.moment, tuple(inliers), u,
-                GOOD if status is TriangulationStatus.OK else WEAK)
+                self._quality(status, R, t, segments, d, m))
         return out
 
     def line_covariance_world(

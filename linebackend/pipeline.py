@@ -36,7 +36,7 @@ import numpy as np
 
 from linebackend.batch import BatchConfig, active_graph, marginal_covariances, run_batch
 from linebackend.errors import InputError
-from linebackend.extent import ExtentConfig, endpoint_lambdas, line_extents
+from linebackend.extent import ExtentConfig, LineExtent, endpoint_lambdas, line_extents
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.graph import (
     GraphBuilder,
@@ -159,28 +159,51 @@ def map_line_extents(builder: GraphBuilder, entries, estimate: gtsam.Values) -> 
     ``entries`` are ``(track, LineEstimate)``; one vectorised pass over all their views. An end
     no view places (every ray grazes the line) falls back to the other end, and a line with
     neither to its point closest to its cameras' centroid (a zero-length extent). ``None``
-    for a weak line whose views disagree along it (:data:`WEAK_LINE_MAX_SPAN_RATIO`): not mapped.
+    for a weak line whose views disagree along it (:data:`WEAK_LINE_MAX_SPAN_RATIO`) or that has
+    an end no view at ≥ :data:`WEAK_LINE_MIN_RAY_ANGLE_DEG` places: not mapped.
+    """
+    return map_line_extents_with_reasons(builder, entries, estimate)[0]
+
+
+def map_line_extents_with_reasons(
+    builder: GraphBuilder, entries, estimate: gtsam.Values
+) -> tuple[list, list[TrackReason | None]]:
+    """:func:`map_line_extents`, and per entry why it has no extent (``None``: it has one).
+
+    ``INCONSISTENT``: a weak line whose views disagree along it; ``DEGENERATE``: a weak line
+    with an end no steep view places (its views graze it).
     """
     if not entries:
-        return []
+        return [], []
     # An end is placed from rays at an angle to the line; an error δθ of the line moves it by
     # about ρ·δθ / sin α, so a weak line (direction σ up to several degrees) takes its ends from
     # steeper rays only (WEAK_LINE_MIN_RAY_ANGLE_DEG).
     good = [i for i, (_, line) in enumerate(entries) if line.quality == "good"]
     weak = [i for i, (_, line) in enumerate(entries) if line.quality != "good"]
-    out: list[np.ndarray] = [np.empty(0)] * len(entries)
+    out: list[np.ndarray | None] = [np.empty(0)] * len(entries)
+    reasons: list[TrackReason | None] = [None] * len(entries)
     for group, min_angle in ((good, ExtentConfig().min_ray_angle_deg),
                              (weak, WEAK_LINE_MIN_RAY_ANGLE_DEG)):
-        for i, ends in zip(group, _extents_of(builder, [entries[i] for i in group], estimate,
-                                              min_angle), strict=True):
+        ends_of, reasons_of = _extents_of(builder, [entries[i] for i in group], estimate,
+                                          min_angle)
+        for i, ends, reason in zip(group, ends_of, reasons_of, strict=True):
             out[i] = ends
-    return out
+            reasons[i] = reason
+    return out, reasons
 
 
 #: Smallest angle (deg) between a view's endpoint ray and a weak line for that view to place an
 #: end of it (measured on the room log, 5 % wrong associations: at the default 5°, weak lines
 #: had extents up to 11 m for a 2 m segment; see docs/backend.md).
 WEAK_LINE_MIN_RAY_ANGLE_DEG = 20.0
+#: A weak line is mapped only if, at each end, a view's ray makes at least this angle (deg) with
+#: it (the end then comes from the views at ≥ WEAK_LINE_MIN_RAY_ANGLE_DEG if any, else from
+#: those at ≥ this); else its views graze it and it is not mapped (reason ``degenerate``).
+#: Measured over the full regression suite (100 runs, 6822 weak lines, 79 of them longer than
+#: 1.5× their true segment + 0.3 m, up to 686 m): requiring 5° / 10° / 15° / 20° at both ends
+#: leaves 79 / 70 / 47 / 24 of those and keeps 166 / 166 / 166 / 163 of the 166 estimable
+#: weak lines (the 3 lost at 20°: clutter, ends seen at 15-19°).
+WEAK_LINE_MIN_END_RAY_ANGLE_DEG = 15.0
 #: A weak line whose extent is longer than this many times the median part one view saw has
 #: views that disagree along it (a wrong line in their common plane): not mapped (reason
 #: ``inconsistent``). Measured on the room log: such lines were 17–87° off while claiming a
@@ -188,10 +211,26 @@ WEAK_LINE_MIN_RAY_ANGLE_DEG = 20.0
 WEAK_LINE_MAX_SPAN_RATIO = 3.0
 
 
+def _combined_extent(steep: LineExtent, fallback: LineExtent) -> LineExtent:
+    """Each end from ``steep`` where its views determine it, else from ``fallback``."""
+    take = ~np.asarray(steep.determined, dtype=bool)
+    lambdas = np.where(take, fallback.lambdas, steep.lambdas)
+    if not lambdas[0] <= lambdas[1]:  # crossed (or NaN): the fallback's whole extent
+        return fallback
+    pick = take[:, None]
+    return LineExtent(
+        endpoints_world=np.where(pick, fallback.endpoints_world, steep.endpoints_world),
+        endpoint_sigma_m=np.where(take, fallback.endpoint_sigma_m, steep.endpoint_sigma_m),
+        views_used=np.where(take, fallback.views_used, steep.views_used),
+        determined=np.where(take, fallback.determined, steep.determined),
+        lambdas=lambdas,
+    )
+
+
 def _extents_of(builder: GraphBuilder, entries, estimate: gtsam.Values,
-                min_ray_angle_deg: float) -> list[np.ndarray]:
+                min_ray_angle_deg: float) -> tuple[list, list[TrackReason | None]]:
     if not entries:
-        return []
+        return [], []
     rotations, centres, segments, index = [], [], [], []
     for i, (track, line) in enumerate(entries):
         R, t, segs = builder.views(track, list(line.observations), estimate)  # noqa: N806
@@ -199,16 +238,30 @@ def _extents_of(builder: GraphBuilder, entries, estimate: gtsam.Values,
         centres.append(t)
         segments.append(segs)
         index.append(np.full(len(segs), i))
-    extents = line_extents(
-        builder.K, np.concatenate(rotations), np.concatenate(centres), np.concatenate(segments),
-        np.concatenate(index), np.array([line.d for _, line in entries]),
-        np.array([line.m for _, line in entries]),
-        ExtentConfig(pixel_sigma=builder.gate_sigma, min_ray_angle_deg=min_ray_angle_deg),
-    )
-    out = []
+    views = (builder.K, np.concatenate(rotations), np.concatenate(centres),
+             np.concatenate(segments), np.concatenate(index),
+             np.array([line.d for _, line in entries]), np.array([line.m for _, line in entries]))
+    extents = line_extents(*views, ExtentConfig(pixel_sigma=builder.gate_sigma,
+                                                min_ray_angle_deg=min_ray_angle_deg))
+    undetermined = [i for i, extent in enumerate(extents) if not np.all(extent.determined)]
+    if min_ray_angle_deg > WEAK_LINE_MIN_END_RAY_ANGLE_DEG and undetermined:
+        # A weak line's end no view at ≥ 20° places comes from the views at ≥ 15°.
+        fallback = line_extents(*views, ExtentConfig(
+            pixel_sigma=builder.gate_sigma, min_ray_angle_deg=WEAK_LINE_MIN_END_RAY_ANGLE_DEG))
+        for i in undetermined:
+            extents[i] = _combined_extent(extents[i], fallback[i])
+    out: list[np.ndarray | None] = []
+    reasons: list[TrackReason | None] = []
     for (_track, line), extent, t, R, segs in zip(  # noqa: N806
             entries, extents, centres, rotations, segments, strict=True):
         ends = np.array(extent.endpoints_world, dtype=float)
+        if line.quality != "good" and not bool(np.all(extent.determined)):
+            # A weak line must have both ends placed by views at an angle to it (see
+            # WEAK_LINE_MIN_END_RAY_ANGLE_DEG): an end only grazing rays place is where a
+            # line a few degrees off meets nearly parallel rays, anywhere.
+            out.append(None)
+            reasons.append(TrackReason.DEGENERATE)
+            continue
         if line.quality != "good":
             # The views of a weak line must agree on the part of it they saw: a wrong line in
             # the views' common plane (nearly degenerate views) meets their rays far apart.
@@ -218,6 +271,7 @@ def _extents_of(builder: GraphBuilder, entries, estimate: gtsam.Values,
             length = float(np.linalg.norm(ends[1] - ends[0])) if np.all(np.isfinite(ends)) else 0
             if not len(spans) or length > WEAK_LINE_MAX_SPAN_RATIO * float(np.median(spans)):
                 out.append(None)
+                reasons.append(TrackReason.INCONSISTENT)
                 continue
         finite = np.all(np.isfinite(ends), axis=1)
         if finite.any() and not finite.all():
@@ -228,7 +282,8 @@ def _extents_of(builder: GraphBuilder, entries, estimate: gtsam.Values,
             c = t.mean(axis=0)
             ends[:] = p0 + ((c - p0) @ d) * d
         out.append(ends)
-    return out
+        reasons.append(None)
+    return out, reasons
 
 
 def _map_line(builder, track, line: LineEstimate, extent, estimate, covariance,
@@ -292,13 +347,14 @@ def _line_map(
             entries.append((builder.tracks[j], line, True))
     for j, line in sorted((line_only or {}).items()):
         entries.append((builder.tracks[j], line, False))
-    extents = map_line_extents(builder, [(track, line) for track, line, _ in entries], estimate)
+    extents, reasons = map_line_extents_with_reasons(
+        builder, [(track, line) for track, line, _ in entries], estimate)
     lines = []
     removed: list[list[int]] = []
-    for (track, line, in_graph), extent in zip(entries, extents, strict=True):
-        if extent is None:  # a weak line whose views disagree along it
+    for (track, line, in_graph), extent, reason in zip(entries, extents, reasons, strict=True):
+        if extent is None:  # a weak line whose views disagree along it, or graze it
             if not in_graph:
-                builder.tracks.attempt_failed(track, -1, TrackReason.INCONSISTENT, None)
+                builder.tracks.attempt_failed(track, -1, reason, None)
             continue
         covariance = line_covariances.get(track.line_id) if in_graph else None
         entry = _map_line(builder, track, line, extent, estimate, covariance, in_graph)

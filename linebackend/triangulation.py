@@ -46,11 +46,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from linebackend.factors import line_reprojection as _line_reprojection
-from linebackend.geometry import (  # noqa: F401 - the last two were importable from here
-    DEGENERATE_RTOL,
+from linebackend.geometry import (  # noqa: F401 - orthonormal_from_plucker, plucker_D_...
+    DEGENERATE_RTOL,  # ... orthonormal were importable from here
     _deterministic_perpendicular,
     orthonormal_from_plucker,
     plucker_D_orthonormal,
+    skew,
 )
 
 #: Number of pixel coordinates of a segment, [x1, y1, x2, y2].
@@ -811,6 +812,77 @@ def _line_uncertainty(K, rotations, centres, segments, d, m, pixel_sigma):  # no
         distance_m=abs(w1 / w2),
         information_condition=condition,
     )
+
+
+#: :func:`linearisation_asymmetry` above which a line's linearised uncertainty is not trusted
+#: (its map quality is ``weak``). Measured on 7 regression logs (corridor 0/15 % wrong, street,
+#: room 0/5 %; 40 frames; 1055 map lines): above 0.3 are 46 of the 60 lines > 8° off their true
+#: line, 25 of the 284 at 2-8°, 6 of the 711 within 2°, 4 of the 597 estimable lines (0.2: 47,
+#: 29, 11, 8; 0.5: 41, 20, 2, 4).
+MAX_LINEARISATION_ASYMMETRY = 0.3
+
+
+def linearisation_asymmetry(
+    K: np.ndarray,  # noqa: N803
+    world_R_camera: np.ndarray,
+    world_t_camera: np.ndarray,
+    segments_px: np.ndarray,
+    d: np.ndarray,
+    m: np.ndarray,
+    sigmas: float = 3.0,
+) -> float:
+    """How far the cost around a line is from the quadratic its linearised covariance assumes.
+
+    Along each principal direction ``v`` of the 4×4 covariance (orthonormal tangent of
+    the line about the cameras' centroid, :func:`line_uncertainty`), the increase of the sum of
+    squared endpoint distances at ``±sigmas·σ_v`` is ``Δ₊`` and ``Δ₋``; a quadratic gives
+    ``Δ₊ = Δ₋``. Returns the largest ``|Δ₊ − Δ₋| / (Δ₊ + Δ₋)`` over the covariance's four
+    eigenvectors (0: quadratic; above 1: the cost falls on one side, the line is not at the
+    optimum of these views; NaN: singular information).
+    A line at the optimum of a nearly degenerate set of views (a forward camera along a wall
+    edge) can sit on a curved valley whose linearisation claims a small σ while the cost
+    rises steeply on one side and hardly on the other.
+    """
+    rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
+    centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
+    segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
+    origin = centres.mean(axis=0)
+    d = np.array(d, dtype=float).reshape(-1)
+    moment = np.asarray(m, dtype=float).reshape(-1) - np.cross(origin, d)
+    rot_u, w = _orthonormal_from_plucker_unchecked(d, moment, 1e-6)
+    views = _JacobianViews(K, rotations, centres - origin, segments)
+    e0, state = views.errors(rot_u, w)
+    jac = views.jacobian(e0, state).reshape(-1, 4)
+    try:
+        covariance = np.linalg.inv(jac.T @ jac)
+    except np.linalg.LinAlgError:
+        return math.nan
+    eigenvalues, vectors = np.linalg.eigh(0.5 * (covariance + covariance.T))
+    if not (np.all(np.isfinite(eigenvalues)) and eigenvalues[-1] > 0.0):
+        return math.nan
+    base = float(np.sum(e0 * e0))
+    worst = 0.0
+    for k in range(4):
+        step = sigmas * math.sqrt(max(eigenvalues[k], 0.0)) * vectors[:, k]
+        rises = []
+        for sign in (1.0, -1.0):
+            theta = sign * step[:3]
+            angle = float(np.linalg.norm(theta))
+            if angle > 0.0:  # U · Exp(θ) (Rodrigues), W · R(φ): the tangent of the Jacobian
+                axis = skew(theta / angle)
+                exp = np.eye(3) + math.sin(angle) * axis + (1.0 - math.cos(angle)) * axis @ axis
+            else:
+                exp = np.eye(3)
+            phi = sign * float(step[3])
+            c, s_ = math.cos(phi), math.sin(phi)
+            w_new = np.array([c * w[0] - s_ * w[1], s_ * w[0] + c * w[1]])
+            e, _ = views.errors(rot_u @ exp, w_new)
+            rises.append(float(np.sum(e * e)) - base)
+        total = rises[0] + rises[1]
+        if not (math.isfinite(total) and total > 0.0):
+            return math.nan
+        worst = max(worst, abs(rises[0] - rises[1]) / total)
+    return worst
 
 
 def consensus_inliers(

@@ -398,3 +398,51 @@ def test_many_lines_at_once_match_one_by_one_and_time_per_line(scenes):
     )
     assert len(items) > 500
     assert best / len(items) < 1e-3  # generous: measured ~45 µs on a busy machine
+
+
+# --------------------------------------------------------------------------- map lines (pipeline)
+
+
+def _end_ray_angles_deg(line_map, log, line) -> np.ndarray:
+    """Per end of a map line, the largest angle (deg) between the line and the ray from a camera
+    that kept an observation of its track to that end (computed here, from the map's poses
+    and the log, not from the extent module)."""
+    removed = {tuple(pair) for pair in line_map.stats.get("removed_observations", [])}
+    poses = line_map.pose_by_frame()
+    d = line.direction / np.linalg.norm(line.direction)
+    best = np.zeros(2)
+    for frame in log.frames:
+        rows = frame.row_indices()
+        for k in np.nonzero(np.asarray(frame.track_ids) == line.id)[0]:
+            if (frame.frame, int(rows[k])) in removed:
+                continue
+            centre = np.asarray(poses[frame.frame].translation())
+            for end in range(2):
+                ray = line.endpoints_world[end] - centre
+                sin = np.linalg.norm(np.cross(ray, d)) / np.linalg.norm(ray)
+                best[end] = max(best[end], math.degrees(math.asin(min(sin, 1.0))))
+    return best
+
+
+@pytest.mark.parametrize(("scene", "outlier_rate", "seed"),
+                         [("street", 0.0, 4), ("corridor", 0.15, 2)])
+def test_weak_map_lines_have_both_ends_seen_at_an_angle(scene, outlier_rate, seed):
+    # Named cases: before the rule, these maps held weak lines 30° and 12° off whose far ends
+    # only rays at 0.2-0.3° to the line placed — extents of 105 m and 692 m for segments of
+    # 3.1 m and 3.7 m. A weak line is mapped only when views at ≥ 15° to it place both its
+    # ends (pipeline.WEAK_LINE_MIN_END_RAY_ANGLE_DEG).
+    from linebackend.evaluation import extent_excess_m
+    from linebackend.pipeline import refine_log
+
+    log = simulate(scene, frames=FRAMES, seed=seed,
+                   config=ObservationConfig(outlier_rate=outlier_rate))
+    line_map = refine_log(log.header, log.frames).line_map
+    weak = [line for line in line_map.lines if line.quality == "weak"]
+    assert weak
+    for line in weak:
+        # the map's ends are σ-weighted means of views' placements: the ray to the mapped end
+        # can be a little below the threshold the view's own endpoint passed
+        assert _end_ray_angles_deg(line_map, log, line).min() >= 12.0, line.id
+    excess = [extent_excess_m(line.endpoints_world, log.groundtruth.lines[line.id])
+              for line in line_map.lines if line.id in log.groundtruth.lines]
+    assert max(excess) < 5.0  # measured 3.2 m / 2.5 m: wrong "good" lines (~10° off)

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from linebackend.evaluation import line_angle_deg, point_line_distance
-from linebackend.geometry import orthonormal_from_plucker
+from linebackend.geometry import orthonormal_from_plucker, plucker_from_orthonormal
 from linebackend.triangulation import (
     TriangulationConfig,
     TriangulationStatus,
@@ -11,6 +11,7 @@ from linebackend.triangulation import (
     line_errors_and_jacobian,
     line_reprojection_errors,
     line_uncertainty,
+    linearisation_asymmetry,
     refine_line,
     reprojection_errors_px,
     triangulate_line,
@@ -257,3 +258,60 @@ def test_line_parallel_to_the_motion_is_degenerate_despite_an_apparent_plane_ang
     assert np.degrees(np.arccos(min(1.0, cosines.min()))) > 1.0  # the plane angle is no help
     res = triangulate_line(CAMERA.K, R, t, obs, TriangulationConfig())
     assert res.status is TriangulationStatus.DEGENERATE
+
+
+# -- the linearisation test of a line's uncertainty (map quality) -------------------------------
+
+
+def _asymmetry_by_finite_differences(K, R, t, segments, d, m, sigmas=3.0):  # noqa: N803
+    """linearisation_asymmetry, computed independently: numerical Jacobian of the endpoint
+    distances (reprojection_errors_px) in the centroid-frame orthonormal tangent."""
+    origin = t.mean(axis=0)
+    rot_u, w = orthonormal_from_plucker(d, m - np.cross(origin, d))
+
+    def residuals(delta):
+        rot = gtsam.Rot3(rot_u).retract(delta[:3]).matrix()  # U·Exp(θ)
+        c, s = np.cos(delta[3]), np.sin(delta[3])
+        d2, m2 = plucker_from_orthonormal(rot, np.array([c * w[0] - s * w[1], s * w[0] + c * w[1]]))
+        return reprojection_errors_px(K, R, t, segments, d2, m2 + np.cross(origin, d2)).ravel()
+
+    h = 1e-6
+    jac = np.stack([(residuals(h * e) - residuals(-h * e)) / (2 * h) for e in np.eye(4)], axis=1)
+    values, vectors = np.linalg.eigh(np.linalg.inv(jac.T @ jac))
+    step = sigmas * np.sqrt(values[-1]) * vectors[:, -1]
+    base = residuals(np.zeros(4)) @ residuals(np.zeros(4))
+    up = residuals(step) @ residuals(step) - base
+    down = residuals(-step) @ residuals(-step) - base
+    return abs(up - down) / (up + down)
+
+
+def test_linearisation_asymmetry_matches_finite_differences_and_is_small_when_determined():
+    rng = np.random.default_rng(11)
+    poses = orbit_poses(8, arc=1.0)
+    segments = random_segments(rng, 6)
+    obs = observe(CAMERA, poses, segments, sigma=1.0, rng=rng)
+    R, t = _arrays(poses)
+    for j, (p, q) in enumerate(segments):
+        d, m = refine_line(CAMERA.K, R, t, obs[:, j], (q - p) / np.linalg.norm(q - p),
+                           np.cross(p, (q - p) / np.linalg.norm(q - p)), iterations=10)
+        ours = linearisation_asymmetry(CAMERA.K, R, t, obs[:, j], d, m)
+        brute = _asymmetry_by_finite_differences(CAMERA.K, R, t, obs[:, j], d, m)
+        assert ours == pytest.approx(brute, abs=1e-4)
+        if line_uncertainty(CAMERA.K, R, t, obs[:, j], d, m, 1.0).direction_sigma_deg <= 2.0:
+            assert ours < 0.1  # determined by the orbit: the cost is nearly quadratic
+        # (one line here, σ 3.3°, has 0.61: a weak line's cost is far from quadratic)
+
+
+def test_forward_corridor_lines_claiming_a_small_sigma_are_weak():
+    # Named case (corridor, 15 % wrong associations, seed 0), lines seen by a forward camera
+    # along the corridor that the map called good: track 52 (in the graph) 9.0° off its true
+    # line claiming σ 0.29°, track 124 (line-only) 9.7° off claiming 0.72°; their asymmetry is
+    # 0.95 and 0.90. (Track 60, 8.4° off claiming 0.19°, has 0.08 and stays good: not every
+    # wrong line has a lopsided cost.)
+    from linebackend.datasets.synthetic import ObservationConfig, simulate
+    from linebackend.pipeline import refine_log
+
+    log = simulate("corridor", frames=40, seed=0, config=ObservationConfig(outlier_rate=0.15))
+    by_id = refine_log(log.header, log.frames).line_map.line_by_id()
+    for track in (52, 124):
+        assert track not in by_id or by_id[track].quality == "weak", track
