@@ -1102,11 +1102,16 @@ class GraphBuilder:
     # -- the end: every track somewhere ----------------------------------------------------------
 
     def line_estimate(
-        self, line_id: int, estimate: gtsam.Values, pose_values: gtsam.Values | None = None
+        self, line_id: int, estimate: gtsam.Values, pose_values: gtsam.Values | None = None,
+        check_linearisation: bool = True,
     ) -> LineEstimate | None:
         """Return a landmark's line at ``estimate``, its uncertainty (poses fixed) and quality.
 
-        Poses from ``pose_values`` when given, else from ``estimate``.
+        Poses from ``pose_values`` when given, else from ``estimate``. ``check_linearisation``
+        (the map's quality, at a converged estimate): a line within the gates is good only if
+        its linearised uncertainty holds (:meth:`_quality`); without it (the replay's frames,
+        unconverged estimates) the gates alone decide, so that adding views never turns a
+        good line weak.
         """
         track = self.tracks[line_id]
         line = self._line_of(line_id, estimate)
@@ -1120,9 +1125,10 @@ class GraphBuilder:
         u = line_uncertainty(self.K, R, t, segments, *line, self._triangulation.pixel_sigma)
         status = uncertainty_status(u, self._triangulation)
         return LineEstimate(line_id, line[0], line[1], tuple(obs), u,
-                            self._quality(status, R, t, segments, *line))
+                            self._quality(status, R, t, segments, *line, check_linearisation))
 
-    def _quality(self, status: TriangulationStatus, R, t, segments, d, m) -> str:  # noqa: N803
+    def _quality(self, status: TriangulationStatus, R, t, segments, d, m,  # noqa: N803
+                 check_linearisation: bool = True) -> str:
         """GOOD when within the gates and the linearised uncertainty holds, else WEAK.
 
         The uncertainty holds when the cost around the line is close to the quadratic it
@@ -1131,6 +1137,8 @@ class GraphBuilder:
         """
         if status is not TriangulationStatus.OK:
             return WEAK
+        if not check_linearisation:
+            return GOOD
         asymmetry = linearisation_asymmetry(self.K, R, t, segments, d, m)
         return GOOD if asymmetry <= MAX_LINEARISATION_ASYMMETRY else WEAK
 

@@ -314,6 +314,8 @@ def snapshot_from_values(
     builder: GraphBuilder,
     values: gtsam.Values,
     line_only: Mapping[int, LineEstimate] | None = None,
+    *,
+    final: bool = False,
 ) -> MapSnapshot:
     """Poses and lines of ``builder``'s graph at ``values`` (an iSAM2 or LM estimate).
 
@@ -321,7 +323,9 @@ def snapshot_from_values(
     than 2 active observations is not drawn, as in the map), with its quality flag;
     ``line_only`` adds the line-only estimates of the other tracks
     (:meth:`GraphBuilder.line_only_estimates`, made once after the final convergence, as the
-    pipeline does). Extents as the map's (:func:`map_extents`).
+    pipeline does). Extents as the map's (:func:`map_extents`). ``final``: ``values`` is the
+    converged estimate, and the flags are the map's (with the linearisation check); else
+    the gates' alone (``GraphBuilder.line_estimate(check_linearisation=False)``).
     """
     frames = [f for f in builder.frames if values.exists(pose_key(f))]
     poses = {f: values.atPose3(pose_key(f)) for f in frames}
@@ -337,7 +341,7 @@ def snapshot_from_values(
             for obs in track.observations_in(ObservationState.ACTIVE)
             if track.frames[obs] in poses
         )
-        line = builder.line_estimate(line_id, values)
+        line = builder.line_estimate(line_id, values, check_linearisation=final)
         if line is None or not all(track.frames[k] in poses for k in line.observations):
             not_drawn += 1
             continue
@@ -1502,7 +1506,8 @@ class IncrementalMap:
         for line_id in reestimate:
             cache = current[line_id]
             cache.estimate = (
-                builder.line_estimate(line_id, values) if len(cache.observations) >= 2 else None
+                builder.line_estimate(line_id, values, check_linearisation=False)
+                if len(cache.observations) >= 2 else None
             )
             cache.estimate_active = len(cache.observations)
         self.reestimated += len(reestimate)
@@ -1676,7 +1681,7 @@ def replay_isam(
     final_frame = int(frames[-1].frame) + 1
     recorder.set_frame(final_frame)
     line_only = builder.line_only_estimates(runner.estimate)
-    snapshot = snapshot_from_values(builder, runner.estimate, line_only)
+    snapshot = snapshot_from_values(builder, runner.estimate, line_only, final=True)
     _log_state(recorder, builder, snapshot, colouring, groundtruth)
     recorder.log_scalar("outliers", runner.outliers_removed)
     recorder.log_image(frame_image(builder, frames[-1], runner.estimate, snapshot))
