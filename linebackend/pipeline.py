@@ -48,6 +48,7 @@ from linebackend.graph import (
 from linebackend.isam import IsamConfig, IsamRunner
 from linebackend.map_io import LineMap, MapLine, MapPose, write_map, write_tum
 from linebackend.tracks import TrackReason
+from linebackend.triangulation import MAX_LINEARISATION_ASYMMETRY, linearisation_asymmetry
 from linebackend.types import Frame, SegmentLogHeader
 
 ProgressCallback = Callable[[int, int], None]
@@ -211,6 +212,29 @@ WEAK_LINE_MIN_END_RAY_ANGLE_DEG = 15.0
 WEAK_LINE_MAX_SPAN_RATIO = 3.0
 
 
+def _agreed_part(d: np.ndarray, m: np.ndarray, lambdas: np.ndarray, sin_angle: np.ndarray,
+                 ends: np.ndarray) -> np.ndarray:
+    """Return the part of a line every view at ≥ WEAK_LINE_MIN_END_RAY_ANGLE_DEG saw, (2, 3).
+
+    For a weak line whose cost is far from quadratic (its covariance is not to be believed):
+    not the union of what the views saw but their intersection, the most inward low end and
+    high end (``lambdas``, ``sin_angle``: :func:`linebackend.extent.endpoint_lambdas`, column
+    0 the low end). Measured over the full regression suite: of the 46 weak lines longer than
+    1.5× their true segment + 0.3 m, 45 had an asymmetry above 0.3 (and 38 of the 186
+    estimable weak lines). An empty intersection gives the midpoint (a zero-length extent);
+    an end no such view places keeps ``ends``.
+    """
+    unit = d / np.linalg.norm(d)
+    p0 = np.cross(unit, m / np.linalg.norm(d))
+    steep = sin_angle >= math.sin(math.radians(WEAK_LINE_MIN_END_RAY_ANGLE_DEG))  # NaN: False
+    current = (np.asarray(ends, dtype=float) - p0) @ unit
+    low = float(np.max(lambdas[steep[:, 0], 0])) if steep[:, 0].any() else float(current[0])
+    high = float(np.min(lambdas[steep[:, 1], 1])) if steep[:, 1].any() else float(current[1])
+    if not low <= high:
+        low = high = 0.5 * (low + high)
+    return p0 + np.array([[low], [high]]) * unit
+
+
 def _combined_extent(steep: LineExtent, fallback: LineExtent) -> LineExtent:
     """Each end from ``steep`` where its views determine it, else from ``fallback``."""
     take = ~np.asarray(steep.determined, dtype=bool)
@@ -265,7 +289,7 @@ def _extents_of(builder: GraphBuilder, entries, estimate: gtsam.Values,
         if line.quality != "good":
             # The views of a weak line must agree on the part of it they saw: a wrong line in
             # the views' common plane (nearly degenerate views) meets their rays far apart.
-            lambdas, _, _, _ = endpoint_lambdas(builder.K, R, t, segs, line.d, line.m)
+            lambdas, _, sin_angle, _ = endpoint_lambdas(builder.K, R, t, segs, line.d, line.m)
             spans = np.abs(lambdas[:, 1] - lambdas[:, 0])
             spans = spans[np.isfinite(spans)]
             length = float(np.linalg.norm(ends[1] - ends[0])) if np.all(np.isfinite(ends)) else 0
@@ -273,6 +297,9 @@ def _extents_of(builder: GraphBuilder, entries, estimate: gtsam.Values,
                 out.append(None)
                 reasons.append(TrackReason.INCONSISTENT)
                 continue
+            asymmetry = linearisation_asymmetry(builder.K, R, t, segs, line.d, line.m)
+            if not asymmetry <= MAX_LINEARISATION_ASYMMETRY:
+                ends = _agreed_part(line.d, line.m, lambdas, sin_angle, ends)
         finite = np.all(np.isfinite(ends), axis=1)
         if finite.any() and not finite.all():
             ends[~finite] = ends[finite][0]
