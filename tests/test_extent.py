@@ -446,3 +446,23 @@ def test_weak_map_lines_have_both_ends_seen_at_an_angle(scene, outlier_rate, see
     excess = [extent_excess_m(line.endpoints_world, log.groundtruth.lines[line.id])
               for line in line_map.lines if line.id in log.groundtruth.lines]
     assert max(excess) < 5.0  # measured 3.2 m / 2.5 m: wrong "good" lines (~10° off)
+
+
+def test_agreed_part_is_the_intersection_of_the_steep_views():
+    # The extent of a weak line with a lopsided cost: what every view at >= 15° saw.
+    from linebackend.pipeline import _agreed_part
+
+    d = np.array([0.0, 0.0, 2.0])  # not unit: the function normalises d and m together
+    m = np.cross(np.array([1.0, 0.0, 0.0]), d)  # the line x = 1, y = 0, along z; p0 = (1, 0, 0)
+    lambdas = np.array([[0.0, 5.0], [1.0, 4.0], [2.0, 10.0], [-50.0, 90.0]])
+    steep, grazing = math.sin(math.radians(30)), math.sin(math.radians(3))
+    sin_angle = np.array([[steep, steep], [steep, steep], [steep, steep], [grazing, grazing]])
+    union = np.array([[1.0, 0.0, -50.0], [1.0, 0.0, 90.0]])
+    ends = _agreed_part(d, m, lambdas, sin_angle, union)
+    np.testing.assert_allclose(ends, [[1.0, 0.0, 2.0], [1.0, 0.0, 4.0]])
+    # views that saw disjoint parts: a zero-length extent at the middle of the crossed ends
+    crossed = _agreed_part(d, m, np.array([[0.0, 1.0], [3.0, 4.0]]), sin_angle[:2], union)
+    np.testing.assert_allclose(crossed, [[1.0, 0.0, 2.0], [1.0, 0.0, 2.0]])
+    # an end no steep view places keeps the given one
+    sin_angle[:, 1] = grazing
+    np.testing.assert_allclose(_agreed_part(d, m, lambdas, sin_angle, union)[1], union[1])
