@@ -127,7 +127,14 @@ class IsamConfig:
     #: and without them :meth:`finish` rebuilds no ISAM2.
     final_gauss_newton_steps: int | None = None
     final_diagonal_damping: bool = True
-    final_gate_rounds: int = 2
+    #: Gate-and-readmit rounds of :meth:`finish` (each converges again; they stop as soon as a
+    #: round changes nothing). Multi-pass tracks need several: what the online gate removed
+    #: on the second pass before the loop closure comes back a part at a time as the lines
+    #: and poses settle. Measured, warehouse 1500 frames (5 % wrong associations): 2 rounds
+    #: left 1.67 % of the correct observations removed (of them 280 of 572 fitting with
+    #: χ² < 9.21 at the final estimate), 5 rounds 0.78 %; estimable coverage 99.5 → 100 %,
+    #: ATE 1.87 → 1.58 cm, line distance 1.80 → 1.36 cm; CPU 143 → 187 s.
+    final_gate_rounds: int = 5
     outlier_gate: bool = True
     #: ``None``: QR for a log weighted with the tiny σ floor (σ = 0: Cholesky measured to
     #: report indeterminant systems on the stiff normal equations), else Cholesky (faster).
