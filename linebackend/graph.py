@@ -53,7 +53,9 @@ again when the line moves). Optionally (:attr:`GraphConfig.ended_track_attempt`)
 observed for :attr:`GraphConfig.track_end_frames` frames is tried at once; every track that
 grew since its last attempt is tried once more at the end of the log
 (:meth:`GraphBuilder.initialise_remaining`, gates tightened by
-:attr:`GraphConfig.final_attempt_gate_scale`). After the final convergence every track that is
+:attr:`GraphConfig.final_attempt_gate_scale`; the line must be settled: refined on all its
+inlier views, within the gates and with a nearly quadratic cost there,
+:meth:`GraphBuilder._settled_line`). After the final convergence every track that is
 not a landmark gets a line-only estimate at the final poses when its views support one
 (:meth:`GraphBuilder.line_only_estimates`, flagged weak above the gates), else keeps its reason.
 """
@@ -788,10 +790,39 @@ class GraphBuilder:
                     or len(track) <= track.last_attempt_views
                 ):
                     continue
-                records.extend(self._try_initialise(track, -1, None, estimate, values, gates))
+                records.extend(self._try_initialise(track, -1, None, estimate, values, gates,
+                                                    settle=True))
                 if track.initialised:
                     new_landmarks.append(track.line_id)
         return GraphIncrement(records=records, values=values, new_landmarks=new_landmarks)
+
+    def _settled_line(self, track: Track, inliers: list[int], d, m, estimate, current,
+                      gates: TriangulationConfig):
+        """Return the line refined on *all* its inlier views if its gates and linearisation hold.
+
+        For the last attempts (:meth:`initialise_remaining`): such a line gets no later views,
+        only the final convergence, and the solve saw at most ``max_triangulation_views`` of its
+        views. Refined on all of them (poses fixed), it must pass the uncertainty gates and have
+        a cost close to the quadratic its covariance assumes
+        (:func:`~linebackend.triangulation.linearisation_asymmetry` ≤
+        :data:`~linebackend.triangulation.MAX_LINEARISATION_ASYMMETRY`), else ``None``.
+        Measured, warehouse 360 frames: of the 4 lines the last attempts added, the two with
+        asymmetry 0.47 and 3.4 at their refined line were 5.5° and 63° off their true line, and
+        the second slid 1 rad in the final LM over 30 iterations (7.5 s of a 24 s refine); the
+        other two (0.03, 0.015) were 0.4° and 0.3° off. Not for a log of exact segments (σ = 0,
+        factors at :data:`MIN_PIXEL_SIGMA`, gates at the nominal 1 px): ±3 nominal σ is far
+        outside what such a line's views allow, and the test rejected lines that held the
+        trajectory (noise-free corridor, seed 1: ATE 0.96 → 31 cm).
+        """
+        R, t, segments = self.views(track, inliers, estimate, current)  # noqa: N806
+        d, m = refine_line(self.K, R, t, segments, d, m, 10)
+        u = line_uncertainty(self.K, R, t, segments, d, m, self._triangulation.pixel_sigma)
+        if uncertainty_status(u, gates) is not TriangulationStatus.OK:
+            return None
+        if not linearisation_asymmetry(self.K, R, t, segments, d, m) <= (
+                MAX_LINEARISATION_ASYMMETRY):
+            return None
+        return d, m
 
     def _solve_views(self, track: Track, line=None) -> np.ndarray:
         """Observations for the solve: one per frame (the best fit of ``line``), subsampled."""
@@ -869,15 +900,18 @@ class GraphBuilder:
         estimate: gtsam.Values | None,
         values: gtsam.Values,
         gates: TriangulationConfig | None = None,
+        settle: bool = False,
     ) -> list[int]:
         start = time.perf_counter()
         try:
-            return self._attempt(track, current_frame, current, estimate, values, gates)
+            return self._attempt(track, current_frame, current, estimate, values, gates, settle)
         finally:
             self.triangulation_seconds += time.perf_counter() - start
             self.triangulation_attempts += 1
 
-    def _attempt(self, track, current_frame, current, estimate, values, gates) -> list[int]:
+    def _attempt(self, track, current_frame, current, estimate, values, gates,
+                 settle: bool = False) -> list[int]:
+        """One initialisation attempt; ``settle``: the line must be :meth:`_settled_line`."""
         n = len(track)
         self.tracks.attempted(track, n)
         gates = self._triangulation if gates is None else gates
@@ -892,11 +926,18 @@ class GraphBuilder:
             self.tracks.attempt_failed(track, current_frame, TrackReason.INCONSISTENT,
                                        (result.direction, result.moment))
             return []
+        line = (result.direction, result.moment)
+        if settle and self.pixel_sigma == self.gate_sigma:
+            line = self._settled_line(track, inliers, *line, estimate, current, gates)
+            if line is None:
+                self.tracks.attempt_failed(track, current_frame, TrackReason.UNCERTAIN,
+                                           (result.direction, result.moment))
+                return []
         self.tracks.promote(track, current_frame)
-        U, W = orthonormal_from_line(result.direction, result.moment)
+        U, W = orthonormal_from_line(*line)
         values.insert(line_u_key(track.line_id), U)
         values.insert(line_w_key(track.line_id), W)
-        self.initial_lines[track.line_id] = (result.direction, result.moment)
+        self.initial_lines[track.line_id] = line
         records = [self._line_record(track, obs) for obs in inliers]
         frames_in = {track.frames[k] for k in inliers}
         for obs in rest:
