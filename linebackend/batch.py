@@ -25,7 +25,7 @@ import numpy as np
 
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key, values_subset
 from linebackend.graph import CHI2_2DOF, POSE_DOF, GraphBuilder
-from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt, restart_lambda
+from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt
 from linebackend.tracks import TrackReason
 
 #: Dimension of the line tangent [θ (3), φ (1)].
@@ -85,13 +85,8 @@ def active_graph(builder: GraphBuilder) -> gtsam.NonlinearFactorGraph:
     return graph
 
 
-def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, frames=(),
-              lambda_initial=LMParams.lambda_initial):
-    """LM (:mod:`linebackend.levenberg_marquardt`); appends the cost after every iteration.
-
-    Returns the estimate, the iterations and the λ for the next round's LM
-    (:func:`~linebackend.levenberg_marquardt.restart_lambda`).
-    """
+def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, frames=()):
+    """LM (:mod:`linebackend.levenberg_marquardt`); appends the cost after every iteration."""
     pose_keys = [pose_key(f) for f in frames]
 
     def poses_settled(delta: gtsam.VectorValues) -> bool:
@@ -108,14 +103,13 @@ def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, fra
             absolute_error_tol=config.absolute_error_tol,
             lambda_schedule=config.lambda_schedule,
             diagonal_damping=config.diagonal_damping,
-            lambda_initial=lambda_initial,
         ),
         on_iteration=on_iteration,
         frozen=frozen,
         step_converged=poses_settled,
     )
     costs.extend(result.costs)
-    return result.values, result.iterations, restart_lambda(result)
+    return result.values, result.iterations
 
 
 def _gate(
@@ -168,7 +162,6 @@ def run_batch(
     iterations = 0
     removed = readmitted = demoted = 0
     initial_error = None
-    lam = LMParams.lambda_initial
     for round_index in range(config.outlier_rounds + 1):
         graph = active_graph(builder)
         values = values_subset(estimate, graph.keyVector())
@@ -181,8 +174,8 @@ def run_batch(
         if initial_error is None:
             initial_error = float(graph.error(values))
             costs.append(initial_error)
-        estimate, its, lam = _optimise(graph, values, config, costs, on_iteration,
-                                       builder.batch.frozen, builder.frames, lam)
+        estimate, its = _optimise(graph, values, config, costs, on_iteration,
+                                  builder.batch.frozen, builder.frames)
         iterations += its
         if round_index == config.outlier_rounds:
             break

@@ -50,12 +50,7 @@ import numpy as np
 from linebackend.errors import LineBackendError
 from linebackend.factors.keys import copy_value, line_u_key, line_w_key, pose_key, values_subset
 from linebackend.graph import CHI2_2DOF, GraphBuilder
-from linebackend.levenberg_marquardt import (
-    LMParams,
-    is_indeterminant,
-    levenberg_marquardt,
-    restart_lambda,
-)
+from linebackend.levenberg_marquardt import LMParams, is_indeterminant, levenberg_marquardt
 from linebackend.tracks import TrackReason, TrackState
 from linebackend.types import Frame
 
@@ -283,9 +278,6 @@ class IsamRunner:
         #: as the frame steps made it, :attr:`estimate` is the converged one)
         self._finishing = False
         self._finished = False
-        #: λ of the next final LM: where the last one stopped (clamped), so that a round after
-        #: a gate does not begin with the near-Gauss–Newton steps the last one rejected
-        self._final_lambda = LMParams.lambda_initial
         #: in finish(): whether the ISAM2 was rebuilt at the current estimate (polish steps)
         self._isam_at_estimate = False
         #: Time (s) of the χ² gates of the frame steps, and of :meth:`finish`.
@@ -443,10 +435,7 @@ class IsamRunner:
         and undamped Gauss–Newton steps on the whole graph can overshoot on weakly constrained
         lines (measured: steps of 22 rad, cost up 10×); LM is damped (Nielsen's λ schedule).
         It stops when an accepted step lowers the cost by less than ``final_absolute_tol`` or
-        ``final_relative_tol`` of it, or after ``final_relinearizations`` iterations. A round
-        after the first starts at the λ where the last one stopped
-        (:func:`~linebackend.levenberg_marquardt.restart_lambda`): the graph changed only by a
-        gate. With
+        ``final_relative_tol`` of it, or after ``final_relinearizations`` iterations. With
         ``final_gauss_newton_steps`` > 0, undamped steps (a fresh ISAM2 each) polish the
         optimum and the ISAM2 is rebuilt there; by default the ISAM2 is left as the frame
         steps made it (the run is over: :attr:`estimate` is the result).
@@ -458,7 +447,6 @@ class IsamRunner:
             relative_error_tol=self.config.final_relative_tol,
             absolute_error_tol=self._absolute_tol(),
             diagonal_damping=self.config.final_diagonal_damping,
-            lambda_initial=self._final_lambda,
             lambda_schedule=self.config.final_lambda_schedule or (
                 "fixed" if self._stiff else "nielsen"),
         )
@@ -473,7 +461,6 @@ class IsamRunner:
             return
         optimum = lm.values
         self.final_iterations += lm.iterations
-        self._final_lambda = restart_lambda(lm)
         # Polish by undamped Gauss–Newton steps (a fresh ISAM2 at the estimate): near the
         # optimum they converge quadratically, also along directions where LM's damping crawls
         # (measured: the scale of the map, fixed by the odometry alone). A step that raises the

@@ -64,28 +64,6 @@ class LMResult:
     stop: str = "converged"
     #: Damped linear systems solved (accepted and rejected trial steps).
     solves: int = 0
-    #: λ when it stopped (a later LM on a slightly changed graph may start from it).
-    final_lambda: float = float("nan")
-
-
-#: Bounds of the λ a later LM on a slightly changed graph starts from (:func:`restart_lambda`).
-RESTART_LAMBDA_BOUNDS = (LMParams.lambda_initial, 1e3 * LMParams.lambda_initial)
-
-
-def restart_lambda(result: LMResult) -> float:
-    """Return the λ for the next LM on nearly the same graph (e.g. after an outlier gate).
-
-    Where ``result`` stopped, clamped to :data:`RESTART_LAMBDA_BOUNDS` (the default start if it
-    has none).
-
-    From the default 1e-5 each such round begins with near-Gauss–Newton steps the last round
-    had already learned to damp (measured, warehouse 1500 frames, iSAM2 mode: solves of the
-    final rounds 2–6 75 → 38, ``refine`` CPU 188 → 162 s).
-    """
-    low, high = RESTART_LAMBDA_BOUNDS
-    if not np.isfinite(result.final_lambda):
-        return low
-    return float(min(max(result.final_lambda, low), high))
 
 
 def is_indeterminant(exc: BaseException) -> bool:
@@ -204,7 +182,7 @@ def levenberg_marquardt(
                 lam *= params.lambda_factor
             if lam >= params.lambda_upper_bound:
                 result.stop = "lambda_upper_bound"
-                result.values, result.error, result.final_lambda = values, error, lam
+                result.values, result.error = values, error
                 return result
         previous = error
         values, error = candidate, new_error
@@ -217,8 +195,6 @@ def levenberg_marquardt(
             step_converged is None or step_converged(delta))
         if error <= 0.0 or small or decrease <= params.relative_error_tol * previous:
             result.values, result.error, result.stop = values, error, "converged"
-            result.final_lambda = lam
             return result
     result.values, result.error, result.stop = values, error, "max_iterations"
-    result.final_lambda = lam
     return result

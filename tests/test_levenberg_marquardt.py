@@ -6,13 +6,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from linebackend.levenberg_marquardt import (
-    RESTART_LAMBDA_BOUNDS,
-    LMParams,
-    LMResult,
-    levenberg_marquardt,
-    restart_lambda,
-)
+from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt
 
 
 def bundle_problem(seed: int):
@@ -160,29 +154,3 @@ def test_unknown_lambda_schedule_is_an_error():
     graph, initial = bundle_problem(0)
     with pytest.raises(ValueError, match="lambda_schedule"):
         levenberg_marquardt(graph, initial, LMParams(lambda_schedule="nope"))
-
-
-@pytest.mark.parametrize("seed", [0, 1])
-def test_final_lambda_is_where_the_schedule_stopped(seed):
-    """``final_lambda`` is the λ the schedule reached: within its bounds, and a restart from the
-    optimum at that λ (what the iSAM2 runner's final rounds do) takes no rejected step."""
-    graph, initial = bundle_problem(seed)
-    result = levenberg_marquardt(graph, initial, LMParams(lambda_schedule="nielsen"))
-    assert np.isfinite(result.final_lambda) and result.final_lambda > 0
-    assert LMParams().lambda_lower_bound <= result.final_lambda < LMParams().lambda_upper_bound
-    again = levenberg_marquardt(graph, result.values, LMParams(
-        lambda_schedule="nielsen", lambda_initial=result.final_lambda))
-    assert again.solves == again.iterations <= 2
-    assert again.error <= result.error * (1 + 1e-12)
-
-
-def test_restart_lambda_is_clamped():
-    def stopped_at(lam):
-        return LMResult(values=gtsam.Values(), iterations=0, error=0.0, final_lambda=lam)
-
-    low, high = RESTART_LAMBDA_BOUNDS
-    assert (low, high) == (1e-5, 1e-2)
-    assert restart_lambda(stopped_at(1e-9)) == low
-    assert restart_lambda(stopped_at(3e-4)) == 3e-4
-    assert restart_lambda(stopped_at(10.0)) == high
-    assert restart_lambda(stopped_at(float("nan"))) == low
