@@ -321,6 +321,9 @@ class LineEstimate:
     observations: tuple[int, ...]
     uncertainty: LineUncertainty
     quality: str
+    #: :func:`~linebackend.triangulation.linearisation_asymmetry` of this line at these views
+    #: and poses, when the quality test computed it (``None``: not computed)
+    asymmetry: float | None = None
 
 
 #: Quality flags of a map line.
@@ -1166,22 +1169,23 @@ class GraphBuilder:
         u = line_uncertainty(self.K, R, t, segments, *line, self._triangulation.pixel_sigma)
         status = uncertainty_status(u, self._triangulation)
         return LineEstimate(line_id, line[0], line[1], tuple(obs), u,
-                            self._quality(status, R, t, segments, *line, check_linearisation))
+                            *self._quality(status, R, t, segments, *line, check_linearisation))
 
     def _quality(self, status: TriangulationStatus, R, t, segments, d, m,  # noqa: N803
-                 check_linearisation: bool = True) -> str:
+                 check_linearisation: bool = True) -> tuple[str, float | None]:
         """GOOD when within the gates and the linearised uncertainty holds, else WEAK.
 
         The uncertainty holds when the cost around the line is close to the quadratic it
         assumes (:func:`~linebackend.triangulation.linearisation_asymmetry` at most
-        :data:`~linebackend.triangulation.MAX_LINEARISATION_ASYMMETRY`).
+        :data:`~linebackend.triangulation.MAX_LINEARISATION_ASYMMETRY`). Returns the flag and
+        the asymmetry when it was computed (else ``None``).
         """
         if status is not TriangulationStatus.OK:
-            return WEAK
+            return WEAK, None
         if not check_linearisation:
-            return GOOD
+            return GOOD, None
         asymmetry = linearisation_asymmetry(self.K, R, t, segments, d, m)
-        return GOOD if asymmetry <= MAX_LINEARISATION_ASYMMETRY else WEAK
+        return (GOOD if asymmetry <= MAX_LINEARISATION_ASYMMETRY else WEAK), asymmetry
 
     def line_only_estimates(self, estimate: gtsam.Values) -> dict[int, LineEstimate]:
         """Every pending track a line at the poses of ``estimate``, if its views support one.
@@ -1236,7 +1240,7 @@ class GraphBuilder:
             status = uncertainty_status(u, self._triangulation)
             out[track.line_id] = LineEstimate(
                 track.line_id, result.direction, result.moment, tuple(inliers), u,
-                self._quality(status, R, t, segments, d, m))
+                *self._quality(status, R, t, segments, d, m))
         return out
 
     def line_covariance_world(

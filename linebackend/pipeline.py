@@ -297,7 +297,9 @@ def _extents_of(builder: GraphBuilder, entries, estimate: gtsam.Values,
                 out.append(None)
                 reasons.append(TrackReason.INCONSISTENT)
                 continue
-            asymmetry = linearisation_asymmetry(builder.K, R, t, segs, line.d, line.m)
+            asymmetry = line.asymmetry  # computed by the quality test at these views, if it ran
+            if asymmetry is None:
+                asymmetry = linearisation_asymmetry(builder.K, R, t, segs, line.d, line.m)
             if not asymmetry <= MAX_LINEARISATION_ASYMMETRY:
                 ends = _agreed_part(line.d, line.m, lambdas, sin_angle, ends)
         finite = np.all(np.isfinite(ends), axis=1)

@@ -253,6 +253,13 @@ class _ReprojectionViews:
         return np.max(np.abs(self.errors(d, m)), axis=1)
 
 
+def _view_arrays(world_R_camera, world_t_camera, segments_px):  # noqa: N803
+    """Float arrays ``(n, 3, 3)`` rotations, ``(n, 3)`` centres and ``(n, 4)`` segments."""
+    return (np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3),
+            np.asarray(world_t_camera, dtype=float).reshape(-1, 3),
+            np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM))
+
+
 def line_reprojection_errors(
     world_R_camera: np.ndarray,
     world_t_camera: np.ndarray,
@@ -542,9 +549,7 @@ def refine_line(
     world. Stops early when the step is below 1e-12; keeps the input if a step increases the
     cost.
     """
-    rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
-    centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
-    segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
+    rotations, centres, segments = _view_arrays(world_R_camera, world_t_camera, segments_px)
     return _refine_line(K, rotations, centres, segments, d, m, iterations)
 
 
@@ -610,9 +615,7 @@ def triangulate_line(
     does not discard information. ``precheck`` tests the uncertainty already at the linear
     solution (it hardly depends on the exact line), before the costlier refinement.
     """
-    rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
-    centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
-    segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
+    rotations, centres, segments = _view_arrays(world_R_camera, world_t_camera, segments_px)
     n = len(segments)
     nan3 = np.full(3, np.nan)
     inliers = np.ones(n, dtype=bool)
@@ -767,9 +770,7 @@ def line_uncertainty(
     the line closest to c, ``p0 = −(w1/w2) u3``, moves perpendicular to the line by
     ``−(w1/w2) θ2 u1 + φ/w2² u3``.
     """
-    rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
-    centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
-    segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
+    rotations, centres, segments = _view_arrays(world_R_camera, world_t_camera, segments_px)
     return _line_uncertainty(K, rotations, centres, segments, d, m, pixel_sigma)
 
 
@@ -843,9 +844,7 @@ def linearisation_asymmetry(
     edge) can sit on a curved valley whose linearisation claims a small σ while the cost
     rises steeply on one side and hardly on the other.
     """
-    rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
-    centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
-    segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
+    rotations, centres, segments = _view_arrays(world_R_camera, world_t_camera, segments_px)
     origin = centres.mean(axis=0)
     d = np.array(d, dtype=float).reshape(-1)
     moment = np.asarray(m, dtype=float).reshape(-1) - np.cross(origin, d)
@@ -904,9 +903,7 @@ def consensus_inliers(
     ``max_reprojection_px``. Returns the inlier mask of the best-supported hypothesis (at least
     ``min_views`` frames), or ``None``.
     """
-    rotations = np.asarray(world_R_camera, dtype=float).reshape(-1, 3, 3)
-    centres = np.asarray(world_t_camera, dtype=float).reshape(-1, 3)
-    segments = np.asarray(segments_px, dtype=float).reshape(-1, SEGMENT_DIM)
+    rotations, centres, segments = _view_arrays(world_R_camera, world_t_camera, segments_px)
     n = len(segments)
     if n < 2:
         return None
