@@ -820,12 +820,8 @@ class GraphBuilder:
         R, t, segments = self.views(track, inliers, estimate, current)  # noqa: N806
         d, m = refine_line(self.K, R, t, segments, d, m, 10)
         u = line_uncertainty(self.K, R, t, segments, d, m, self._triangulation.pixel_sigma)
-        if uncertainty_status(u, gates) is not TriangulationStatus.OK:
-            return None
-        if not linearisation_asymmetry(self.K, R, t, segments, d, m) <= (
-                MAX_LINEARISATION_ASYMMETRY):
-            return None
-        return d, m
+        quality, _ = self._quality(uncertainty_status(u, gates), R, t, segments, d, m)
+        return (d, m) if quality == GOOD else None
 
     def _solve_views(self, track: Track, line=None) -> np.ndarray:
         """Observations for the solve: one per frame (the best fit of ``line``), subsampled."""
