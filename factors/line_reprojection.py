@@ -9,6 +9,14 @@ Values and conventions
   ``gtsam.Rot3`` U and a ``gtsam.Rot2`` W, with ``m_w = w1·u1`` and ``d_w = w2·u2``
   (``u_i`` the columns of U, ``(w1, w2) = (cos, sin)`` of W; this scale has ``|m|² + |d|² = 1``),
   updated ``U·Exp(θ)`` and ``W·R(φ)``.
+* Anchor (optional, per line, a constant of the factor): the line's values may be the line in a
+  frame translated to a world point ``a`` (``anchor_world``): the values hold ``(d_w, m_a)``
+  with ``m_a = m_w − a × d_w``, i.e. the moment about the anchor. The error is that of the camera
+  ``(R, t − a)`` seen against the anchored line (``m_w − t × d_w = m_a − (t − a) × d_w``); the
+  pose Jacobian is unchanged (``(R, t − a) = (I, −a)·T``, a constant factor on the left, and
+  GTSAM perturbs on the right). Why: ``U``'s rotation about the line moves the line by
+  ``|m|·θ``, free when the line passes through the origin of its frame (``m = 0``); anchored at
+  a camera that sees it, ``|m_a|`` is that camera's distance to the line. Default: the origin.
 * Calibration: ``gtsam.Cal3_S2`` with zero skew (a non-zero skew is rejected). Pixel origin at the
   centre of the top-left pixel.
 
@@ -347,6 +355,8 @@ class LineReprojectionBatch:
         self._u_obj: list[gtsam.Rot3 | None] = []
         self._w_obj: list[gtsam.Rot2 | None] = []
         self._line_columns = _GrowingColumns(LINE_ROWS)
+        self._line_anchor = _GrowingColumns(3, fill=0.0)  # anchor_world per line slot
+        self._anchored = False  # any non-zero anchor (else the kernel skips the shift)
         # Factors.
         self._f_pose = _GrowingArray((), dtype=np.int64)
         self._f_line = _GrowingArray((), dtype=np.int64)
@@ -403,9 +413,14 @@ class LineReprojectionBatch:
         start_px: Sequence[float],
         end_px: Sequence[float],
         noise_model: gtsam.noiseModel.Base,
+        anchor_world: Sequence[float] | None = None,
     ) -> gtsam.CustomFactor:
         """Make a line reprojection factor on (pose, U, W); see :func:`line_reprojection_factor`."""
         fx, fy, cx, cy = _check_calibration(calibration)
+        anchor = np.zeros(3) if anchor_world is None else np.asarray(anchor_world, dtype=float)
+        if anchor.shape != (3,) or not np.all(np.isfinite(anchor)):
+            raise ValueError(f"line reprojection factor: anchor_world must be 3 finite numbers, "
+                             f"got {anchor_world}")
         start = _check_pixel(start_px, "start_px")
         end = _check_pixel(end_px, "end_px")
         if noise_model.dim() != RESIDUAL_DIM:
@@ -429,6 +444,13 @@ class LineReprojectionBatch:
             self._w_obj.append(None)
             self._line_verified.append(0)
             self._line_columns.append(np.nan)
+            self._line_anchor.append(anchor)
+            self._anchored = self._anchored or bool(np.any(anchor != 0.0))
+        elif not np.array_equal(self._line_anchor.view[:, line_slot], anchor):
+            raise ValueError(
+                f"line reprojection factor: the line ({u_key}, {w_key}) has the anchor "
+                f"{self._line_anchor.view[:, line_slot].tolist()} in this batch, got "
+                f"{anchor.tolist()}")
         index = self._f_pose.append(pose_slot)
         self._f_line.append(line_slot)
         self._f_pose_list.append(pose_slot)
@@ -694,9 +716,12 @@ class LineReprojectionBatch:
         f_pose, f_line = self._f_pose.view, self._f_line.view
         level = np.frombuffer(self._level, dtype=np.int8)
         with_jacobians = need == _JACOBIANS
+        # np.take keeps the gathered columns C-contiguous (fancy indexing would not)
+        poses = np.take(self._pose_columns.view, f_pose[todo], axis=1)
+        if self._anchored:  # the camera relative to the line's anchor: (R, t − a)
+            poses[9:12] -= np.take(self._line_anchor.view, f_line[todo], axis=1)
         e, e_D_pose, e_D_U, e_D_W, degenerate = _errors(
-            # np.take keeps the gathered columns C-contiguous (fancy indexing would not)
-            np.take(self._pose_columns.view, f_pose[todo], axis=1),
+            poses,
             np.take(self._line_columns.view, f_line[todo], axis=1),
             np.ascontiguousarray(self._f_constants.view[:, todo]),
             with_jacobians, self.degenerate_residual_px, self.degeneracy_tol)
@@ -732,6 +757,7 @@ def line_reprojection_factor(
     end_px: Sequence[float],
     noise_model: gtsam.noiseModel.Base,
     batch: LineReprojectionBatch | None = None,
+    anchor_world: Sequence[float] | None = None,
 ) -> gtsam.CustomFactor:
     """Make a factor on (T_world_camera, U, W) whose error is two signed pixel distances.
 
@@ -749,6 +775,10 @@ def line_reprojection_factor(
     batch
         The :class:`LineReprojectionBatch` whose cache the factor shares; by default a
         module-wide batch. Make one batch per graph for long-running programs.
+    anchor_world
+        The world point the line's values are anchored at (module docstring: the values hold
+        the moment about it, ``m_a = m_w − a × d_w``); one anchor per line within a batch
+        (``ValueError`` otherwise). Default: the world origin.
 
     Returns
     -------
@@ -761,4 +791,5 @@ def line_reprojection_factor(
         if _DEFAULT_BATCH is None:
             _DEFAULT_BATCH = LineReprojectionBatch()
         batch = _DEFAULT_BATCH
-    return batch.factor(pose_key, u_key, w_key, calibration, start_px, end_px, noise_model)
+    return batch.factor(pose_key, u_key, w_key, calibration, start_px, end_px, noise_model,
+                        anchor_world)

@@ -24,6 +24,7 @@ import gtsam
 import numpy as np
 
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key, values_subset
+from linebackend.geometry import world_tangent_D_anchored_tangent
 from linebackend.graph import CHI2_2DOF, POSE_DOF, GraphBuilder
 from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt
 from linebackend.tracks import TrackReason
@@ -208,7 +209,7 @@ def run_batch(
             for f in builder.frames:
                 graph.add(gtsam.PriorFactorPose3(pose_key(f), initial.atPose3(pose_key(f)), noise))
         result.pose_covariances, result.line_covariances = marginal_covariances(
-            graph, estimate, builder.frames, builder.landmarks()
+            graph, estimate, builder.frames, builder.landmarks(), builder.anchors
         )
         result.marginals_seconds = time.perf_counter() - t0
     result.seconds = time.perf_counter() - start
@@ -220,8 +221,15 @@ def marginal_covariances(
     estimate: gtsam.Values,
     frames: list[int],
     line_ids: list[int],
+    anchors: dict[int, np.ndarray] | None = None,
 ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
-    """Marginal covariances: ``{frame: 6×6}`` ([ω, v]) and ``{line: 4×4}`` ([θ, φ])."""
+    """Marginal covariances: ``{frame: 6×6}`` ([ω, v]) and ``{line: 4×4}`` ([θ, φ]).
+
+    A line's is in the tangent of its *world* orthonormal representation: the marginal of its
+    values, which hold the line anchored at ``anchors[j]`` when given
+    (:attr:`linebackend.graph.GraphConfig.anchor_lines`), is mapped by
+    :func:`~linebackend.geometry.world_tangent_D_anchored_tangent`.
+    """
     marginals = gtsam.Marginals(graph, estimate)
     poses = {f: np.asarray(marginals.marginalCovariance(pose_key(f))) for f in frames}
     lines = {}
@@ -234,5 +242,12 @@ def marginal_covariances(
         cov[:3, 3:] = joint.at(u, w)
         cov[3:, :3] = joint.at(w, u)
         cov[3:, 3:] = joint.at(w, w)
+        anchor = None if anchors is None else anchors.get(j)
+        if anchor is not None:
+            W = estimate.atRot2(w)  # noqa: N806
+            T = world_tangent_D_anchored_tangent(  # noqa: N806
+                estimate.atRot3(u).matrix(), (W.c(), W.s()), anchor)
+            cov = T @ cov @ T.T
+            cov = 0.5 * (cov + cov.T)
         lines[j] = cov
     return poses, lines

@@ -35,6 +35,7 @@ against an independent computation.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -953,3 +954,34 @@ def plucker_D_orthonormal(rot_u: np.ndarray, w: np.ndarray) -> np.ndarray:  # no
     jac[3:, 2] = w1 * u2
     jac[3:, 3] = -w2 * u1
     return jac
+
+
+def world_tangent_D_anchored_tangent(  # noqa: N802
+    rot_u_anchored: np.ndarray, w_anchored: np.ndarray, anchor_world: np.ndarray,
+) -> np.ndarray:
+    """Jacobian (4×4) of the world line's tangent ``[θ, φ]`` w.r.t. the anchored line's.
+
+    The anchored orthonormal representation ``(U_a, w_a)`` stands for ``(d, m_a)`` with
+    ``m_a = m − a × d`` (the moment about the anchor ``a``); the world line is
+    ``x = [d; m] = M·[d; m_a]``, ``M = [[I, 0], [[a]×, I]]``, brought to unit norm. Both tangents
+    are those of the right-multiplicative updates of :func:`plucker_D_orthonormal`. With
+    ``x' = M·x_a`` and the world representation ``(U, w)`` of ``x = x'/|x'|``::
+
+        ∂x/∂δ_a = (I − x xᵀ)·M·J_a / |x'|,   δ_w = J_w⁺ · ∂x/∂δ_a
+
+    (``J_a``, ``J_w`` the 6×4 :func:`plucker_D_orthonormal` at the two representations; the
+    columns of ``J_w`` span the tangent of the unit Plücker quadric at ``x``, where ∂x lies).
+    A covariance in the anchored tangent maps to the world tangent as ``T Σ Tᵀ``.
+    """
+    rot_u_anchored = _as_matrix(rot_u_anchored, (3, 3), "U")
+    anchor = _as_vector(anchor_world, 3, "anchor")
+    d_a, m_a = plucker_from_orthonormal(rot_u_anchored, w_anchored)
+    x_prime = np.concatenate([d_a, m_a + np.cross(anchor, d_a)])
+    scale = float(np.linalg.norm(x_prime))
+    x = x_prime / scale
+    rot_u, w = orthonormal_from_plucker(x[:3], x[3:], klein_tol=math.inf)
+    motion = np.eye(PLUCKER_DIM)
+    motion[3:, :3] = skew(anchor)
+    dx = (np.eye(PLUCKER_DIM) - np.outer(x, x)) @ motion @ plucker_D_orthonormal(
+        rot_u_anchored, w_anchored) / scale
+    return np.linalg.lstsq(plucker_D_orthonormal(rot_u, w), dx, rcond=None)[0]

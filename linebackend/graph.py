@@ -8,6 +8,11 @@ Conventions
   ``line_w_key(j)``: the orthonormal representation (Bartoli & Sturm 2005) of the Plücker line
   (d, m = p × d), ``U = [m/|m|, d/|d|, m×d/|m×d|]``, ``(cos W, sin W) ∝ (|m|, |d|)``; back,
   ``m = cos W·u1``, ``d = sin W·u2``. Tangent [θ (3), φ (1)], update ``U·Exp(θ)``, ``W·R(φ)``.
+  The values hold the line *anchored* at a world point ``a`` (:meth:`GraphBuilder.anchor_of`,
+  :attr:`GraphConfig.anchor_lines`): the moment about it, ``m_a = m − a × d``; the anchor is
+  the centre of the camera of the line's first inlier view at its first promotion, fixed for
+  the run. Read and write line values through :meth:`GraphBuilder.line_from_values` and
+  :meth:`GraphBuilder.line_values` (world (d, m) in and out).
 - Pixels: origin at the centre of the top-left pixel.
 
 The graph
@@ -232,6 +237,12 @@ class GraphConfig:
     #: ... and the median χ² of its observations' endpoint distances (at the gate σ) at most
     #: this (the median of χ² with 2 degrees of freedom is 1.39).
     line_only_max_median_chi2: float = 4.0
+    #: Anchor each landmark's values at the centre of a camera that sees it (module docstring):
+    #: the rotation of U about the line moves the line by |m|·θ, free for a line through the
+    #: origin of its frame (m = 0). Measured (warehouse, 1500 frames; a floor line through the
+    #: world origin, |m| → 8 mm): without anchors the final LM crawled on that rotation,
+    #: 0.03–0.4 rad per step; see docs/backend.md.
+    anchor_lines: bool = True
 
 
 @dataclass(eq=False)
@@ -446,6 +457,8 @@ class GraphBuilder:
         self._guesses: dict[int, gtsam.Pose3] = {}  # the log's pose guesses
         #: Triangulated initial lines, ``{id: (d, m)}`` (the latest promotion).
         self.initial_lines: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        #: The anchor of each landmark's values, ``{id: a_world (3,)}`` (module docstring).
+        self.anchors: dict[int, np.ndarray] = {}
         self.frames_without_motion_prior = 0
         self.unassociated_segments = 0
         self.segments_outside_image = 0
@@ -496,6 +509,7 @@ class GraphBuilder:
             segment[:2],
             segment[2:],
             self.line_noise,
+            self.anchors.get(track.line_id),
         )
         index = self._add_record(
             FactorRecord(
@@ -691,10 +705,35 @@ class GraphBuilder:
 
     def _line_of(self, line_id: int, estimate: gtsam.Values | None):
         if estimate is not None and estimate.exists(line_u_key(line_id)):
-            return line_from_orthonormal(
-                estimate.atRot3(line_u_key(line_id)), estimate.atRot2(line_w_key(line_id))
-            )
+            return self.line_from_values(line_id, estimate)
         return self.initial_lines.get(line_id)
+
+    def anchor_of(self, line_id: int) -> np.ndarray:
+        """Return the world point the line's values are anchored at (the origin if none)."""
+        anchor = self.anchors.get(line_id)
+        return np.zeros(3) if anchor is None else anchor
+
+    def line_values(self, line_id: int, d: np.ndarray, m: np.ndarray) -> tuple[gtsam.Rot3,
+                                                                              gtsam.Rot2]:
+        """(U, W) to store for the world line (d, m = p × d): its moment about the anchor."""
+        d = np.asarray(d, dtype=float)
+        return orthonormal_from_line(d, np.asarray(m, dtype=float)
+                                     - np.cross(self.anchor_of(line_id), d))
+
+    def line_from_values(self, line_id: int, values: gtsam.Values) -> tuple[np.ndarray,
+                                                                           np.ndarray]:
+        """Return the world line (|d| = 1, m = p × d) of a landmark's values in ``values``."""
+        d, m = line_from_orthonormal(values.atRot3(line_u_key(line_id)),
+                                     values.atRot2(line_w_key(line_id)))
+        return d, m + np.cross(self.anchor_of(line_id), d)
+
+    def insert_line(self, values: gtsam.Values, line_id: int, d: np.ndarray,
+                    m: np.ndarray) -> tuple[gtsam.Rot3, gtsam.Rot2]:
+        """Insert the landmark's values for the world line (d, m); returns them."""
+        U, W = self.line_values(line_id, d, m)  # noqa: N806
+        values.insert(line_u_key(line_id), U)
+        values.insert(line_w_key(line_id), W)
+        return U, W
 
     def _ready(self, track: Track, estimate, current) -> bool:
         """Whether a pending track should be tried now: its information has grown enough.
@@ -933,9 +972,10 @@ class GraphBuilder:
                                            (result.direction, result.moment))
                 return []
         self.tracks.promote(track, current_frame)
-        U, W = orthonormal_from_line(*line)
-        values.insert(line_u_key(track.line_id), U)
-        values.insert(line_w_key(track.line_id), W)
+        if self.config.anchor_lines and track.line_id not in self.anchors:
+            _, centres, _ = self.views(track, inliers[:1], estimate, current)
+            self.anchors[track.line_id] = centres[0].copy()
+        U, W = self.insert_line(values, track.line_id, *line)  # noqa: N806
         self.initial_lines[track.line_id] = line
         records = [self._line_record(track, obs) for obs in inliers]
         frames_in = {track.frames[k] for k in inliers}
@@ -1029,7 +1069,9 @@ class GraphBuilder:
         angles = [estimate.atRot2(line_w_key(int(j))) for j in unique_lines]
         cos_sin = np.array([(W.c(), W.s()) for W in angles])
         R = poses[frame_index, :3, :3]  # noqa: N806
-        t = poses[frame_index, :3, 3]
+        # the cameras relative to the lines' anchors (see line_reprojection's docstring)
+        anchors = np.array([self.anchor_of(int(j)) for j in unique_lines]).reshape(-1, 3)
+        t = poses[frame_index, :3, 3] - anchors[line_index]
         U = rotations[line_index]  # noqa: N806
         w = cos_sin[line_index]
         e, *_ = line_reprojection_errors(

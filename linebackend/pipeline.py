@@ -37,13 +37,12 @@ import numpy as np
 from linebackend.batch import BatchConfig, active_graph, marginal_covariances, run_batch
 from linebackend.errors import InputError
 from linebackend.extent import ExtentConfig, LineExtent, endpoint_lambdas, line_extents
-from linebackend.factors.keys import line_u_key, line_w_key, pose_key
+from linebackend.factors.keys import line_u_key, pose_key
 from linebackend.graph import (
     GraphBuilder,
     GraphConfig,
     LineEstimate,
     ObservationState,
-    orthonormal_from_line,
 )
 from linebackend.isam import IsamConfig, IsamRunner
 from linebackend.map_io import LineMap, MapLine, MapPose, write_map, write_tum
@@ -364,9 +363,7 @@ def _line_map(
     for j in sorted(builder.landmarks()):
         if use_initial_lines:
             values = gtsam.Values()
-            U, W = orthonormal_from_line(*builder.initial_lines[j])
-            values.insert(line_u_key(j), U)
-            values.insert(line_w_key(j), W)
+            builder.insert_line(values, j, *builder.initial_lines[j])
             line = builder.line_estimate(j, values, pose_values=estimate)
         elif estimate.exists(line_u_key(j)):
             line = builder.line_estimate(j, estimate)
@@ -411,9 +408,7 @@ def _reprojection_rmse(builder: GraphBuilder, estimate: gtsam.Values, initial_li
         for f in builder.frames:
             values.insert(pose_key(f), estimate.atPose3(pose_key(f)))
         for j in builder.landmarks():
-            U, W = orthonormal_from_line(*builder.initial_lines[j])
-            values.insert(line_u_key(j), U)
-            values.insert(line_w_key(j), W)
+            builder.insert_line(values, j, *builder.initial_lines[j])
         estimate = values
     # |e|² over the 2 endpoints of each observation: per-endpoint RMSE in pixels
     return float(np.sqrt(np.mean(builder.squared_errors_px(pairs, estimate)) / 2.0))
@@ -505,7 +500,8 @@ def refine_frames(
     elif config.covariances and mode is Mode.ISAM2:
         t0 = time.perf_counter()
         pose_cov, line_cov = marginal_covariances(
-            active_graph(builder), estimate, builder.frames, builder.landmarks()
+            active_graph(builder), estimate, builder.frames, builder.landmarks(),
+            builder.anchors,
         )
         stage["marginals_s"] = time.perf_counter() - t0
 

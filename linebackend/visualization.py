@@ -81,7 +81,6 @@ from linebackend.graph import (
     LineEstimate,
     ObservationState,
     Track,
-    line_from_orthonormal,
 )
 from linebackend.isam import IsamConfig, IsamRunner, UpdateStats
 from linebackend.map_io import LineMap
@@ -1469,7 +1468,7 @@ class IncrementalMap:
             track = builder.tracks[line_id]
             cache = self.lines.get(line_id) or _LandmarkCache()
             current[line_id] = cache
-            lines[line_id] = line_from_orthonormal(values.atRot3(u_key), values.atRot2(w_key))
+            lines[line_id] = builder.line_from_values(line_id, values)
             signature = (len(track), track.states.count(active))
             if signature == cache.signature:
                 continue

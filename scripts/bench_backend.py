@@ -176,7 +176,8 @@ def main() -> None:
                     segment = builder.tracks[j].segments_px[record.observation]
                     u_key, w_key = line_u_key(j), line_w_key(j)
                     copy = floor_batch.factor(x, u_key, w_key, calibration, segment[:2],
-                                              segment[2:], builder.line_noise)
+                                              segment[2:], builder.line_noise,
+                                              builder.anchors.get(j))
                     jacobian = copy.linearize(at_insertion)
                     lin = gtsam.Values()
                     for key in (x, u_key, w_key):

@@ -199,7 +199,10 @@ def test_indeterminant_system_is_recovered_by_dropping_the_landmark():
                                 max_direction_sigma_deg=np.inf,
                                 max_position_sigma_ratio=np.inf, min_depth_m=-np.inf,
                                 refine_iterations=0)
-    builder = GraphBuilder(log.header, GraphConfig(triangulation=loose))
+    # Values anchored at the origin (not at the first camera): a single view then gives an
+    # exactly rank-deficient block that iSAM2's Cholesky detects (anchored at the camera the
+    # block is only nearly singular there, and the update goes through).
+    builder = GraphBuilder(log.header, GraphConfig(triangulation=loose, anchor_lines=False))
     runner = IsamRunner(builder)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -240,6 +243,34 @@ def test_batch_fixed_poses_moves_only_lines():
     assert covs and all(c is not None and c.shape == (4, 4) for c in covs)
     for c in covs:
         assert np.allclose(c, c.T, atol=1e-12) and np.all(np.linalg.eigvalsh(c) > 0)
+
+
+def test_line_covariances_are_in_the_world_tangent_whatever_the_anchor():
+    """The map's line covariance is in the tangent of the *world* orthonormal representation:
+    anchored values (the default) give the covariances of origin-anchored values, the
+    parametrisation the map documents (poses fixed: the same lines, the same information)."""
+    from linebackend.batch import BatchConfig
+    from linebackend.graph import GraphConfig
+    from linebackend.pipeline import BatchInit, RefineConfig
+
+    log = simulate("room", frames=20, seed=4, config=ObservationConfig(pixel_sigma=1.0))
+    maps = {}
+    for anchored in (True, False):
+        config = RefineConfig(mode=Mode.BATCH, batch=BatchConfig(fix_poses=True),
+                              batch_init=BatchInit.GUESS, covariances=True,
+                              graph=GraphConfig(anchor_lines=anchored))
+        maps[anchored] = {line.id: line
+                          for line in refine_log(log.header, log.frames, config=config).line_map.lines
+                          if line.in_graph}
+    common = sorted(set(maps[True]) & set(maps[False]))
+    # compared where both runs converged to the same line (measured: 26 of 27 within 0.0012°;
+    # one line 0.1 m from the origin 0.06° apart, where origin-anchored values are nearly free)
+    same = [j for j in common if np.degrees(np.arccos(min(1.0, abs(float(
+        maps[True][j].direction @ maps[False][j].direction))))) < 2e-3]
+    assert len(common) >= 20 and len(same) >= 0.8 * len(common)
+    for j in same:
+        a, b = maps[True][j].covariance, maps[False][j].covariance
+        assert np.abs(a - b).max() <= 2e-3 * np.abs(b).max(), j
 
 
 def test_isam2_callbacks_get_the_linearisation_point_without_a_copy():

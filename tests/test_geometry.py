@@ -30,6 +30,7 @@ from linebackend.geometry import (
     orthonormal_from_plucker,
     plucker_D_orthonormal,
     plucker_from_orthonormal,
+    world_tangent_D_anchored_tangent,
 )
 
 N_CASES = 300
@@ -815,6 +816,46 @@ def test_plucker_D_orthonormal_against_central_differences():
             numeric[:, i] = (cols[0] - cols[1]) / (2 * step)
         err = np.abs(jac - numeric).max() / max(1.0, np.abs(numeric).max())
         assert err <= 1e-7
+
+
+def _orthonormal_by_hand(d: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, float]:
+    """U = [m/|m|, d/|d|, m×d/|m×d|] and the angle of (|m|, |d|), from a line with d·m = 0."""
+    u1, u2 = m / np.linalg.norm(m), d / np.linalg.norm(d)
+    return np.column_stack([u1, u2, np.cross(u1, u2)]), float(
+        np.arctan2(np.linalg.norm(d), np.linalg.norm(m)))
+
+
+def test_world_tangent_D_anchored_tangent_against_central_differences():
+    """Perturb the anchored values (U_a·Exp(θ), W_a·R(φ)), rebuild the world line by hand
+    (m = m_a + a × d) and its world orthonormal representation, and read the world tangent
+    back with gtsam's Rot3 log map; the 4×4 Jacobian must match."""
+    gtsam = pytest.importorskip("gtsam")
+    rng = np.random.default_rng(31)
+    step = 1e-6
+    for case in range(60):  # (at a world line through the origin the world tangent is not
+        # defined: its u1 is arbitrary; the map reports such a line's covariance in it anyway)
+        p, q = rng.normal(0, 4, 3), rng.normal(0, 4, 3)
+        anchor = rng.normal(0, 4, 3)
+        d = q - p
+        u_a, angle_a = _orthonormal_by_hand(d, np.cross(p - anchor, d))
+        u_w, angle_w = _orthonormal_by_hand(d, np.cross(p, d))
+        numeric = np.zeros((LINE_DOF, LINE_DOF))
+        for i in range(LINE_DOF):
+            cols = []
+            for sign in (1.0, -1.0):
+                delta = np.zeros(LINE_DOF)
+                delta[i] = sign * step
+                u_new = u_a @ rodrigues(delta[:3])
+                phi = angle_a + delta[3]
+                d_new, m_a_new = np.sin(phi) * u_new[:, 1], np.cos(phi) * u_new[:, 0]
+                u_w_new, angle_w_new = _orthonormal_by_hand(
+                    d_new, m_a_new + np.cross(anchor, d_new))
+                cols.append(np.concatenate([
+                    gtsam.Rot3.Logmap(gtsam.Rot3(u_w.T @ u_w_new)), [angle_w_new - angle_w]]))
+            numeric[:, i] = (cols[0] - cols[1]) / (2 * step)
+        analytic = world_tangent_D_anchored_tangent(u_a, (np.cos(angle_a), np.sin(angle_a)),
+                                                    anchor)
+        assert np.abs(analytic - numeric).max() <= 1e-6 * max(1.0, np.abs(numeric).max()), case
 
 
 def test_gtsam_boundary_round_trip():

@@ -117,6 +117,7 @@ def test_squared_errors_match_an_independent_projection(warehouse_log):
         W = estimate.atRot2(line_w_key(j))  # noqa: N806
         d, m = plucker_from_orthonormal(estimate.atRot3(line_u_key(j)).matrix(),
                                         np.array([W.c(), W.s()]))
+        m = m + np.cross(builder.anchor_of(j), d)  # the values hold the moment about it
         e = reprojection_errors_px(builder.K, pose[None, :3, :3], pose[None, :3, 3],
                                    track.segments_px[o][None], d, m)
         assert value == pytest.approx(float(np.sum(e**2)), rel=1e-9, abs=1e-12)

@@ -113,10 +113,11 @@ def test_noise_free_endpoints_give_zero_error_and_scale_invariance():
 
 # -- Jacobians -------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("seed", [3, 4])
-def test_jacobians_match_numerical_derivatives_in_gtsams_chart(seed):
+@pytest.mark.parametrize("seed,anchored", [(3, False), (4, False), (5, True)])
+def test_jacobians_match_numerical_derivatives_in_gtsams_chart(seed, anchored):
     """Hundreds of random configurations, all factors of one batch linearised in one graph (the
-    vectorised fast path), each compared with central differences of its own error."""
+    vectorised fast path), each compared with central differences of its own error; with
+    ``anchored`` each line's values hold it anchored at a random world point."""
     rng = np.random.default_rng(seed)
     noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
     batch = LineReprojectionBatch()
@@ -124,13 +125,15 @@ def test_jacobians_match_numerical_derivatives_in_gtsams_chart(seed):
     for i in range(150):
         calibration, _, world_T_camera, p, q, start_px, end_px = random_configuration(rng)
         keys = gtsam.symbol("x", i), gtsam.symbol("u", i), gtsam.symbol("w", i)
-        U, W = orthonormal_from_points(p, q)
+        anchor = rng.normal(0, 3, 3) if anchored else np.zeros(3)
+        U, W = orthonormal_from_points(p - anchor, q - anchor)
         # Move the line off the truth too: non-zero residual from both sides.
         U = U.retract(rng.normal(0, 0.05, 3))
         W = W.retract(rng.normal(0, 0.05, 1))
         for key, value in zip(keys, (world_T_camera, U, W)):
             values.insert(key, value)
-        factor = batch.factor(*keys, calibration, start_px, end_px, noise)
+        factor = batch.factor(*keys, calibration, start_px, end_px, noise,
+                              anchor if anchored else None)
         graph.add(factor)
         cases.append((factor, keys, world_T_camera, U, W))
     linear = graph.linearize(values)
@@ -152,6 +155,67 @@ def test_jacobians_match_numerical_derivatives_in_gtsams_chart(seed):
         for name, a, n in zip(("e_D_pose", "e_D_U", "e_D_W"), analytic, numeric):
             scale = max(np.abs(n).max(), 1.0)
             assert np.abs(a - n).max() <= 1e-6 * scale, (index, name, a, n)
+
+
+def test_anchored_values_give_the_distances_to_the_world_line():
+    """Values holding the line translated by −a (its moment about the anchor a) reproduce the
+    reference distances of the *world* line; one anchor per line in a batch."""
+    rng = np.random.default_rng(11)
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+    batch = LineReprojectionBatch()
+    for i in range(100):
+        calibration, K, world_T_camera, p, q, start_px, end_px = random_configuration(rng)
+        anchor = rng.normal(0, 5, 3)
+        U, W = orthonormal_from_points(p - anchor, q - anchor)
+        keys = gtsam.symbol("x", i), gtsam.symbol("u", i), gtsam.symbol("w", i)
+        factor = batch.factor(*keys, calibration, start_px, end_px, noise, anchor)
+        values = gtsam.Values()
+        for key, value in zip(keys, (world_T_camera, U, W)):
+            values.insert(key, value)
+        np.testing.assert_allclose(factor.unwhitenedError(values),
+                                   reference_errors(K, world_T_camera, p, q, start_px, end_px),
+                                   rtol=1e-9, atol=1e-8)
+    with pytest.raises(ValueError, match="anchor"):  # the same line, another anchor
+        batch.factor(*keys, calibration, start_px, end_px, noise, anchor + 1.0)
+    with pytest.raises(ValueError, match="anchor_world"):
+        batch.factor(gtsam.symbol("x", 999), gtsam.symbol("u", 999), gtsam.symbol("w", 999),
+                     calibration, start_px, end_px, noise, [0.0, np.nan, 0.0])
+
+
+def test_line_through_the_origin_is_determined_in_anchored_values():
+    """Named degenerate case: a line through the world origin (m = 0). Origin-anchored values
+    leave U's rotation about the line free (it moves the line by |m|·θ = 0): the 4 line
+    columns of the stacked Jacobian are rank 3. Anchored at a camera centre, rank 4."""
+    rng = np.random.default_rng(12)
+    calibration, K = random_camera(rng)
+    p, q = np.array([0.0, 0.0, 0.0]), np.array([0.0, 2.0, 0.0])  # through the origin
+    noise = gtsam.noiseModel.Isotropic.Sigma(2, 1.0)
+    singular_values = {}
+    for anchored in (False, True):
+        batch = LineReprojectionBatch()
+        values, rows = gtsam.Values(), []
+        centres = [np.array([x, 1.0, -4.0]) for x in (-2.0, -0.5, 1.0, 2.5)]
+        anchor = centres[0] if anchored else np.zeros(3)
+        if anchored:
+            U, W = orthonormal_from_points(p - anchor, q - anchor)
+        else:  # m = 0: u1 is any unit vector ⟂ d, here x; (cos, sin) of W = (0, 1)
+            U, W = gtsam.Rot3(np.eye(3)), gtsam.Rot2.fromCosSin(0.0, 1.0)
+        values.insert(U_KEY, U)
+        values.insert(W_KEY, W)
+        for i, centre in enumerate(centres):
+            pose = gtsam.Pose3(gtsam.Rot3(), centre)  # looking along +z at the line
+            values.insert(gtsam.symbol("x", i), pose)
+            ends = [project(K, pose, x) for x in (p - 1.5 * (q - p), q)]
+            start_px, end_px = (x[:2] / x[2] for x in ends)
+            factor = batch.factor(gtsam.symbol("x", i), U_KEY, W_KEY, calibration, start_px,
+                                  end_px, noise, anchor if anchored else None)
+            np.testing.assert_allclose(factor.unwhitenedError(values), 0.0, atol=1e-8)
+            A, _ = factor.linearize(values).jacobian()
+            rows.append(A[:, 6:10])  # the U (3) and W (1) columns
+        sv = np.linalg.svd(np.vstack(rows), compute_uv=False)
+        singular_values[anchored] = sv[-1] / sv[0]
+    assert singular_values[False] < 1e-9
+    assert singular_values[True] > 1e-3
 
 
 def test_linearization_is_whitened_by_the_noise_model():

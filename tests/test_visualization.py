@@ -655,6 +655,7 @@ def test_conventions_make_image_and_3d_view_agree(noise_free_log, tmp_path):
             # the backend's residual of the same observation (log pixels, no shift)
             d, m = line_from_orthonormal(runner.estimate.atRot3(line_u_key(track_id)),
                                          runner.estimate.atRot2(line_w_key(track_id)))
+            m = m + np.cross(runner.builder.anchor_of(track_id), d)  # moment about the anchor
             image_line = project_line_by_hand(noise_free_log.header.camera.K, pose, d, m)
             backend.extend(abs(image_line @ np.append(x, 1)) for x in frame.segments_px[row]
                            .reshape(2, 2))
