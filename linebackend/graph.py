@@ -10,9 +10,9 @@ Conventions
   ``m = cos W·u1``, ``d = sin W·u2``. Tangent [θ (3), φ (1)], update ``U·Exp(θ)``, ``W·R(φ)``.
   The values hold the line *anchored* at a world point ``a`` (:meth:`GraphBuilder.anchor_of`,
   :attr:`GraphConfig.anchor_lines`): the moment about it, ``m_a = m − a × d``; the anchor is
-  the centre of the camera of the line's first inlier view at its first promotion, fixed for
-  the run. Read and write line values through :meth:`GraphBuilder.line_from_values` and
-  :meth:`GraphBuilder.line_values` (world (d, m) in and out).
+  the centre of the inlier view nearest to the line at its first promotion
+  (:func:`nearest_anchor`), fixed for the run. Read and write line values through
+  :meth:`GraphBuilder.line_from_values` and :meth:`GraphBuilder.line_values` (world (d, m)).
 - Pixels: origin at the centre of the top-left pixel.
 
 The graph
@@ -237,11 +237,12 @@ class GraphConfig:
     #: ... and the median χ² of its observations' endpoint distances (at the gate σ) at most
     #: this (the median of χ² with 2 degrees of freedom is 1.39).
     line_only_max_median_chi2: float = 4.0
-    #: Anchor each landmark's values at the centre of a camera that sees it (module docstring):
-    #: the rotation of U about the line moves the line by |m|·θ, free for a line through the
-    #: origin of its frame (m = 0). Measured (warehouse, 1500 frames; a floor line through the
-    #: world origin, |m| → 8 mm): without anchors the final LM crawled on that rotation,
-    #: 0.03–0.4 rad per step; see docs/backend.md.
+    #: Anchor each landmark's values at the centre of the camera nearest to it among its views
+    #: (module docstring, :func:`nearest_anchor`): the rotation of U about the line moves the
+    #: line by |m|·θ, free for a line through the origin of its frame (m = 0). Measured
+    #: (warehouse, 1500 frames; a floor line through the world origin, |m| → 8 mm): without
+    #: anchors the final LM crawled on that rotation, 0.03–0.4 rad per step; anchored, the
+    #: whole ``refine`` 79 → 52 s, ATE 3.9 → 1.7 cm (docs/backend.md, "Anchored lines").
     anchor_lines: bool = True
 
 
@@ -290,6 +291,22 @@ def orthonormal_from_line(d: np.ndarray, m: np.ndarray) -> tuple[gtsam.Rot3, gts
     """
     U, w = orthonormal_from_plucker(d, m, klein_tol=math.inf)
     return gtsam.Rot3(U), gtsam.Rot2.fromCosSin(float(w[0]), float(w[1]))
+
+
+def nearest_anchor(centres_world: np.ndarray, d: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Return the anchor of a line's values: the camera centre (of ``(n, 3)``) nearest to it.
+
+    Its distance to the line is |m_a|, the lever of U's rotation about the line: a camera that
+    sees the line is off it (at least the triangulation's minimum depth), and the nearest one
+    couples the line's direction least with its position. Measured against the centre of the
+    first view (warehouse; 1500 frames: lines on an end wall first seen from 13–17 m crawled
+    in the final LM, ``refine`` 113 s against 52 s with the nearest camera; see docs/backend.md).
+    """
+    d = np.asarray(d, dtype=float)
+    unit = d / np.linalg.norm(d)
+    point = np.cross(d, np.asarray(m, dtype=float)) / float(d @ d)  # the line's point nearest 0
+    distances = np.linalg.norm(np.cross(np.asarray(centres_world) - point, unit), axis=1)
+    return np.array(centres_world[int(np.argmin(distances))], dtype=float)
 
 
 def line_from_orthonormal(U: gtsam.Rot3, W: gtsam.Rot2) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
@@ -973,8 +990,8 @@ class GraphBuilder:
                 return []
         self.tracks.promote(track, current_frame)
         if self.config.anchor_lines and track.line_id not in self.anchors:
-            _, centres, _ = self.views(track, inliers[:1], estimate, current)
-            self.anchors[track.line_id] = centres[0].copy()
+            _, centres, _ = self.views(track, inliers, estimate, current)
+            self.anchors[track.line_id] = nearest_anchor(centres, *line)
         U, W = self.insert_line(values, track.line_id, *line)  # noqa: N806
         self.initial_lines[track.line_id] = line
         records = [self._line_record(track, obs) for obs in inliers]

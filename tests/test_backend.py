@@ -259,9 +259,8 @@ def test_line_covariances_are_in_the_world_tangent_whatever_the_anchor():
         config = RefineConfig(mode=Mode.BATCH, batch=BatchConfig(fix_poses=True),
                               batch_init=BatchInit.GUESS, covariances=True,
                               graph=GraphConfig(anchor_lines=anchored))
-        maps[anchored] = {line.id: line
-                          for line in refine_log(log.header, log.frames, config=config).line_map.lines
-                          if line.in_graph}
+        lines = refine_log(log.header, log.frames, config=config).line_map.lines
+        maps[anchored] = {line.id: line for line in lines if line.in_graph}
     common = sorted(set(maps[True]) & set(maps[False]))
     # compared where both runs converged to the same line (measured: 26 of 27 within 0.0012°;
     # one line 0.1 m from the origin 0.06° apart, where origin-anchored values are nearly free)
@@ -271,6 +270,37 @@ def test_line_covariances_are_in_the_world_tangent_whatever_the_anchor():
     for j in same:
         a, b = maps[True][j].covariance, maps[False][j].covariance
         assert np.abs(a - b).max() <= 2e-3 * np.abs(b).max(), j
+
+
+def test_nearest_anchor_is_the_camera_nearest_to_the_line_by_brute_force():
+    from linebackend.graph import nearest_anchor
+
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        p, q = rng.normal(0, 5, 3), rng.normal(0, 5, 3)
+        centres = rng.normal(0, 5, (12, 3))
+        # distance of a point to the line through p and q: |(c − p) × (q − p)| / |q − p|
+        distances = [np.linalg.norm(np.cross(c - p, q - p)) / np.linalg.norm(q - p)
+                     for c in centres]
+        d = 3.0 * (q - p)  # any scale
+        np.testing.assert_array_equal(nearest_anchor(centres, d, np.cross(p, d)),
+                                      centres[int(np.argmin(distances))])
+
+
+def test_landmarks_are_anchored_off_their_lines():
+    """Every landmark's anchor is a camera centre well off its line (|m_a| is the lever of
+    U's rotation about the line, zero for a line through its anchor)."""
+    log = simulate("room", frames=30, seed=2, config=ObservationConfig(outlier_rate=0.05))
+    builder = GraphBuilder(log.header)
+    runner = IsamRunner(builder)
+    for frame in log.frames:
+        runner.step(frame)
+    runner.finish()
+    assert len(builder.landmarks()) >= 20
+    for j in builder.landmarks():
+        d, m = builder.line_from_values(j, runner.estimate)
+        m_anchored = m - np.cross(builder.anchor_of(j), d)
+        assert np.linalg.norm(m_anchored) > 0.3, j  # metres from the anchor camera
 
 
 def test_isam2_callbacks_get_the_linearisation_point_without_a_copy():
