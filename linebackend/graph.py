@@ -243,6 +243,8 @@ class GraphConfig:
     #: (warehouse, 1500 frames; a floor line through the world origin, |m| → 8 mm): without
     #: anchors the final LM crawled on that rotation, 0.03–0.4 rad per step; anchored, the
     #: whole ``refine`` 79 → 52 s, ATE 3.9 → 1.7 cm (docs/backend.md, "Anchored lines").
+    #: Not for σ = 0 logs (factors at the σ floor): there the stiff final LM converged slower
+    #: anchored (noise-free corridor, 4 of 5 seeds worse, one 4.3 m instead of 8 mm ATE).
     anchor_lines: bool = True
 
 
@@ -733,16 +735,19 @@ class GraphBuilder:
     def line_values(self, line_id: int, d: np.ndarray, m: np.ndarray) -> tuple[gtsam.Rot3,
                                                                               gtsam.Rot2]:
         """(U, W) to store for the world line (d, m = p × d): its moment about the anchor."""
+        anchor = self.anchors.get(line_id)
+        if anchor is None:  # (bit for bit the origin-anchored values)
+            return orthonormal_from_line(d, m)
         d = np.asarray(d, dtype=float)
-        return orthonormal_from_line(d, np.asarray(m, dtype=float)
-                                     - np.cross(self.anchor_of(line_id), d))
+        return orthonormal_from_line(d, np.asarray(m, dtype=float) - np.cross(anchor, d))
 
     def line_from_values(self, line_id: int, values: gtsam.Values) -> tuple[np.ndarray,
                                                                            np.ndarray]:
         """Return the world line (|d| = 1, m = p × d) of a landmark's values in ``values``."""
         d, m = line_from_orthonormal(values.atRot3(line_u_key(line_id)),
                                      values.atRot2(line_w_key(line_id)))
-        return d, m + np.cross(self.anchor_of(line_id), d)
+        anchor = self.anchors.get(line_id)
+        return (d, m) if anchor is None else (d, m + np.cross(anchor, d))
 
     def insert_line(self, values: gtsam.Values, line_id: int, d: np.ndarray,
                     m: np.ndarray) -> tuple[gtsam.Rot3, gtsam.Rot2]:
@@ -989,7 +994,8 @@ class GraphBuilder:
                                            (result.direction, result.moment))
                 return []
         self.tracks.promote(track, current_frame)
-        if self.config.anchor_lines and track.line_id not in self.anchors:
+        if (self.config.anchor_lines and self.pixel_sigma == self.gate_sigma
+                and track.line_id not in self.anchors):
             _, centres, _ = self.views(track, inliers, estimate, current)
             self.anchors[track.line_id] = nearest_anchor(centres, *line)
         U, W = self.insert_line(values, track.line_id, *line)  # noqa: N806
@@ -1087,8 +1093,10 @@ class GraphBuilder:
         cos_sin = np.array([(W.c(), W.s()) for W in angles])
         R = poses[frame_index, :3, :3]  # noqa: N806
         # the cameras relative to the lines' anchors (see line_reprojection's docstring)
-        anchors = np.array([self.anchor_of(int(j)) for j in unique_lines]).reshape(-1, 3)
-        t = poses[frame_index, :3, 3] - anchors[line_index]
+        t = poses[frame_index, :3, 3]
+        if self.anchors:
+            anchors = np.array([self.anchor_of(int(j)) for j in unique_lines]).reshape(-1, 3)
+            t = t - anchors[line_index]
         U = rotations[line_index]  # noqa: N806
         w = cos_sin[line_index]
         e, *_ = line_reprojection_errors(
