@@ -466,4 +466,6 @@ def test_pose_guesses_without_odometry_are_relative_constraints():
     independent = dataclasses.replace(guesses_only.header, pose_guess="independent")
     ate_absolute = evaluate_map(refine_log(independent, guesses_only.frames).line_map,
                                 guesses_only.groundtruth).ate_rmse_m
-    assert ate_absolute > 1.5 * ate_relative
+    # measured: 2.38x with origin-anchored lines, 1.46x anchored (relative 1.78 -> 1.92 cm,
+    # independent 4.24 -> 2.80 cm): the independent model got better, not the relative worse
+    assert ate_absolute > 1.3 * ate_relative
