@@ -242,7 +242,7 @@ class GraphConfig:
     #: line by |m|·θ, free for a line through the origin of its frame (m = 0). Measured
     #: (warehouse, 1500 frames; a floor line through the world origin, |m| → 8 mm): without
     #: anchors the final LM crawled on that rotation, 0.03–0.4 rad per step; anchored, the
-    #: whole ``refine`` 79 → 52 s, ATE 3.9 → 1.7 cm (docs/backend.md, "Anchored lines").
+    #: ATE 3.9 → 1.7 cm, distance median 42 → 17 mm (docs/backend.md, "Anchored lines").
     #: Not for σ = 0 logs (factors at the σ floor): there the stiff final LM converged slower
     #: anchored (noise-free corridor, 4 of 5 seeds worse, one 4.3 m instead of 8 mm ATE).
     anchor_lines: bool = True
@@ -301,8 +301,8 @@ def nearest_anchor(centres_world: np.ndarray, d: np.ndarray, m: np.ndarray) -> n
     Its distance to the line is |m_a|, the lever of U's rotation about the line: a camera that
     sees the line is off it (at least the triangulation's minimum depth), and the nearest one
     couples the line's direction least with its position. Measured against the centre of the
-    first view (warehouse; 1500 frames: lines on an end wall first seen from 13–17 m crawled
-    in the final LM, ``refine`` 113 s against 52 s with the nearest camera; see docs/backend.md).
+    first view (warehouse, 1500 frames: lines on an end wall first seen from 13–17 m crawled
+    in the final LM, ``refine`` 113 s against 80 s with the nearest camera; docs/backend.md).
     """
     d = np.asarray(d, dtype=float)
     unit = d / np.linalg.norm(d)
