@@ -245,9 +245,9 @@ def marginal_covariances(
         anchor = None if anchors is None else anchors.get(j)
         if anchor is not None:
             W = estimate.atRot2(w)  # noqa: N806
-            T = world_tangent_D_anchored_tangent(  # noqa: N806
+            world_D_anchored = world_tangent_D_anchored_tangent(
                 estimate.atRot3(u).matrix(), (W.c(), W.s()), anchor)
-            cov = T @ cov @ T.T
+            cov = world_D_anchored @ cov @ world_D_anchored.T
             cov = 0.5 * (cov + cov.T)
         lines[j] = cov
     return poses, lines
