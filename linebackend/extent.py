@@ -43,7 +43,18 @@ part of the line does not pull an end inwards):
 3. the views whose interval ``λ_i ± κ σ_i`` contains ``b`` — those that saw the end there, not
    the ones that stopped short (partial views, fragments, image borders) nor those that ran
    outward beyond their own σ — give the end as their ``1/σ²``-weighted mean; its σ is
-   ``(Σ 1/σ_i²)^{-1/2}``.
+   ``(Σ 1/σ_i²)^{-1/2}``;
+4. with the image size given (the pipeline gives it), the candidate ``b`` of step 2 is put to
+   the vote of the views that looked at it: a view *contradicts* ``b`` when the line's point at
+   ``b`` is in front of it and in its image (``vote_margin_px`` inside the border) while its
+   own end lies inwards of ``b`` beyond its ``κ σ`` — it looked at that part of the line and
+   saw none of it (the fragments of one frame vote once, against only when all of them end
+   inwards). While at least as many views contradict ``b`` as support it (the views whose
+   bound reaches it), ``b`` moves to the next view inwards. A detector that merges a line with
+   a collinear neighbour across a small gap in a minority of the views (OpenCV's LSD on the
+   room's split edges, 15 cm gaps: regression case ``room_render_lsd`` extents to 2.2× the
+   true length) no longer stretches the line over the neighbour; views that could not see an
+   end (image border, behind the camera) never pull it in.
 
 Fallback, when no view determines an end: the median of that end's ``λ`` over the
 ``fallback_views`` least grazing views with positive depth (σ: the median of theirs),
@@ -111,6 +122,11 @@ class ExtentConfig:
         How many of the least grazing views give an end nobody determines (their median).
     min_depth_m
         An endpoint placed at a smaller depth in its camera is invalid.
+    vote_margin_px
+        Step 4: a view votes on a candidate end only where it projects this far inside the
+        image (a detection may stop a few pixels short of the border).
+    max_vote_steps
+        Step 4 moves a candidate at most this many views inwards.
     """
 
     min_ray_angle_deg: float = 5.0
@@ -120,9 +136,12 @@ class ExtentConfig:
     inward_bias_px: float = 1.5
     fallback_views: int = 5
     min_depth_m: float = 1e-3
+    vote_margin_px: float = 5.0
+    max_vote_steps: int = 64
 
     def __post_init__(self) -> None:
-        for name in ("min_ray_angle_deg", "consistency_sigmas", "inward_bias_px", "min_depth_m"):
+        for name in ("min_ray_angle_deg", "consistency_sigmas", "inward_bias_px", "min_depth_m",
+                     "vote_margin_px"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} must be finite and non-negative, got {value}")
@@ -131,6 +150,8 @@ class ExtentConfig:
         for name in ("support_views", "fallback_views"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if int(self.max_vote_steps) < 0:
+            raise ValueError(f"max_vote_steps must be non-negative, got {self.max_vote_steps}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -247,17 +268,38 @@ def _group_starts(groups: np.ndarray, lines: int) -> tuple[np.ndarray, np.ndarra
 
 
 def _robust_ends(
-    groups: np.ndarray, x: np.ndarray, sigma: np.ndarray, lines: int, config: ExtentConfig
+    groups: np.ndarray,
+    x: np.ndarray,
+    sigma: np.ndarray,
+    lines: int,
+    config: ExtentConfig,
+    contradictions=None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per group, the low end (smallest x) from its determining rows: rule steps 2-3."""
+    """Per group, the low end (smallest x) from its determining rows: rule steps 2-4.
+
+    ``contradictions(bound, active)``, when given, returns per group the number of views that
+    contradict the candidate ``bound`` (step 4), computed for the groups in ``active``.
+    """
     kappa = config.consistency_sigmas
     upper = x + kappa * sigma
     order = np.lexsort((upper, groups))
     starts, counts = _group_starts(groups, lines)
-    k = np.minimum(int(config.support_views), counts)
     present = counts > 0
+    rank = np.minimum(int(config.support_views), counts) - 1
     bound = np.full(lines, np.nan)
-    bound[present] = upper[order[starts[present] + k[present] - 1]]
+    bound[present] = upper[order[starts[present] + rank[present]]]
+    active = present & (rank < counts - 1)
+    steps = 0
+    while contradictions is not None and active.any() and steps < config.max_vote_steps:
+        # Step 4: a candidate as many views contradict as support moves one view inwards.
+        against = contradictions(bound, active)
+        move = active & (against >= rank + 1)
+        if not move.any():
+            break
+        rank[move] += 1
+        bound[move] = upper[order[starts[move] + rank[move]]]
+        active = move & (rank < counts - 1)
+        steps += 1
     row_bound = bound[groups]
     used = (x - kappa * sigma <= row_bound) & (upper >= row_bound)
     weights = np.where(used, 1.0 / np.square(sigma), 0.0)
@@ -267,6 +309,59 @@ def _robust_ends(
         value = weighted / total
         value_sigma = 1.0 / np.sqrt(total)
     return value, value_sigma, np.bincount(groups, used, minlength=lines)
+
+
+class _Vote:
+    """Step 4 of the rule: per line, the views that contradict a candidate end.
+
+    A view contradicts the candidate ``b`` (``x`` units of :func:`_robust_ends`: ``λ``, or
+    ``−λ`` for the high end) when the line's point at ``b`` lies in its image, in front of it
+    and ``vote_margin_px`` inside the border, and its own end is inwards of ``b`` beyond its
+    ``κ σ``: the view looked at that part of the line and saw none of it. The rows of one
+    frame (fragments of one detection) vote once, against ``b`` only when all of them end
+    inwards.
+    """
+
+    def __init__(self, K, rotations, centres, groups, x, sigma, sign, p0, directions,  # noqa: N803
+                 lines, config, image_size, frames):
+        self.K, self.rotations, self.centres = K, rotations, centres
+        self.groups, self.sign, self.p0, self.directions = groups, sign, p0, directions
+        self.lines = lines
+        self.inner = x - config.consistency_sigmas * sigma
+        self.margin = config.vote_margin_px
+        self.min_depth = config.min_depth_m
+        self.width, self.height = float(image_size[0]), float(image_size[1])
+        self.keys = None
+        if frames is not None:
+            pairs = np.stack([groups, np.asarray(frames, dtype=np.int64)], axis=1)
+            _, self.keys = np.unique(pairs, axis=0, return_inverse=True)
+            self.keys = self.keys.reshape(-1)
+
+    def __call__(self, bound: np.ndarray, active: np.ndarray) -> np.ndarray:
+        rows = np.flatnonzero(active[self.groups])
+        g = self.groups[rows]
+        b = bound[g]
+        point = self.p0[g] + (self.sign * b)[:, None] * self.directions[g]
+        camera = np.einsum("nji,nj->ni", self.rotations[rows], point - self.centres[rows])
+        pixel = camera @ self.K.T
+        z = pixel[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = pixel[:, 0] / z
+            v = pixel[:, 1] / z
+        seen = ((camera[:, 2] > self.min_depth)
+                & (u >= self.margin) & (u <= self.width - 1.0 - self.margin)
+                & (v >= self.margin) & (v <= self.height - 1.0 - self.margin))
+        inward = self.inner[rows] > b
+        if self.keys is None:
+            return np.bincount(g, seen & inward, minlength=self.lines)
+        keys = self.keys[rows]
+        size = int(self.keys.max()) + 1
+        reached = np.bincount(keys, ~inward, minlength=size) > 0
+        looked = np.bincount(keys, seen, minlength=size) > 0
+        key_group = np.zeros(size, dtype=np.int64)
+        key_group[keys] = g
+        against = looked & ~reached
+        return np.bincount(key_group[against], minlength=self.lines)
 
 
 def _fallback_ends(
@@ -305,14 +400,19 @@ def line_extents(
     directions: np.ndarray,
     moments: np.ndarray,
     config: ExtentConfig = ExtentConfig(),  # noqa: B008 - frozen dataclass
+    image_size: tuple[int, int] | None = None,
+    view_frames: np.ndarray | None = None,
 ) -> list[LineExtent]:
     """Extents of many lines in one vectorised pass (same results as :func:`line_extent`).
 
     The views of every line are stacked: row ``i`` of ``world_R_camera`` ``(n, 3, 3)``,
     ``world_t_camera`` ``(n, 3)`` and ``segments_px`` ``(n, 4)`` is a view of line
     ``line_index[i]``, an index into ``directions`` / ``moments`` ``(L, 3)`` (Plücker d,
-    m = p × d). Returns one :class:`LineExtent` per line, in order (a line without views gets
-    NaN endpoints and ``views_used = 0``).
+    m = p × d). With ``image_size`` (width, height in pixels) the candidate ends are put to
+    the vote of the views that would have seen them (rule step 4); ``view_frames``
+    (row-aligned frame ids) makes the rows of one frame (fragments) one vote. Returns one
+    :class:`LineExtent` per line, in order (a line without views gets NaN endpoints and
+    ``views_used = 0``).
     """
     directions, moments = _unit_lines(directions, moments)
     lines = len(directions)
@@ -341,8 +441,15 @@ def line_extents(
     for k, sign in ((0, 1.0), (1, -1.0)):  # the high end mirrored: x = −λ
         x = sign * lambdas[:, k]
         rows = determining[:, k]
+        x_rows = x[rows] - bias * sigmas[rows, k]
+        vote = None
+        if image_size is not None:
+            vote = _Vote(K, rotations[rows], centres[rows], groups[rows], x_rows,
+                         sigmas[rows, k], sign, _cross(directions, moments), directions, lines,
+                         config, image_size,
+                         None if view_frames is None else np.asarray(view_frames)[rows])
         value, value_sigma, count = _robust_ends(
-            groups[rows], x[rows] - bias * sigmas[rows, k], sigmas[rows, k], lines, config
+            groups[rows], x_rows, sigmas[rows, k], lines, config, vote
         )
         has = count > 0
         determined[:, k] = has

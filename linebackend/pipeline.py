@@ -254,23 +254,28 @@ def _extents_of(builder: GraphBuilder, entries, estimate: gtsam.Values,
                 min_ray_angle_deg: float) -> tuple[list, list[TrackReason | None]]:
     if not entries:
         return [], []
-    rotations, centres, segments, index = [], [], [], []
+    rotations, centres, segments, index, frames = [], [], [], [], []
     for i, (track, line) in enumerate(entries):
         R, t, segs = builder.views(track, list(line.observations), estimate)  # noqa: N806
         rotations.append(R)
         centres.append(t)
         segments.append(segs)
         index.append(np.full(len(segs), i))
+        frames.append(np.asarray(track.frames, dtype=np.int64)[list(line.observations)])
     views = (builder.K, np.concatenate(rotations), np.concatenate(centres),
              np.concatenate(segments), np.concatenate(index),
              np.array([line.d for _, line in entries]), np.array([line.m for _, line in entries]))
+    # the views that looked at a candidate end vote on it (module extent, rule step 4)
+    seen_by = dict(image_size=(builder.header.camera.width, builder.header.camera.height),
+                   view_frames=np.concatenate(frames))
     extents = line_extents(*views, ExtentConfig(pixel_sigma=builder.gate_sigma,
-                                                min_ray_angle_deg=min_ray_angle_deg))
+                                                min_ray_angle_deg=min_ray_angle_deg), **seen_by)
     undetermined = [i for i, extent in enumerate(extents) if not np.all(extent.determined)]
     if min_ray_angle_deg > WEAK_LINE_MIN_END_RAY_ANGLE_DEG and undetermined:
         # A weak line's end no view at ≥ 20° places comes from the views at ≥ 15°.
         fallback = line_extents(*views, ExtentConfig(
-            pixel_sigma=builder.gate_sigma, min_ray_angle_deg=WEAK_LINE_MIN_END_RAY_ANGLE_DEG))
+            pixel_sigma=builder.gate_sigma, min_ray_angle_deg=WEAK_LINE_MIN_END_RAY_ANGLE_DEG),
+            **seen_by)
         for i in undetermined:
             extents[i] = _combined_extent(extents[i], fallback[i])
     out: list[np.ndarray | None] = []

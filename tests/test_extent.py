@@ -466,3 +466,107 @@ def test_agreed_part_is_the_intersection_of_the_steep_views():
     # an end no steep view places keeps the given one
     sin_angle[:, 1] = grazing
     np.testing.assert_allclose(_agreed_part(d, m, lambdas, sin_angle, union)[1], union[1])
+
+
+# -- step 4: the views that looked at a candidate end vote on it ---------------------------------
+
+WIDTH, HEIGHT = EUROC_LIKE_CAMERA.width, EUROC_LIKE_CAMERA.height
+IMAGE = (WIDTH, HEIGHT)
+
+
+def in_image(rotations, centres, point, margin_px=10.0) -> np.ndarray:
+    camera = np.einsum("nji,nj->ni", rotations, point - centres)
+    pixels = camera @ K.T
+    u, v = pixels[:, 0] / pixels[:, 2], pixels[:, 1] / pixels[:, 2]
+    return ((camera[:, 2] > 0) & (u > margin_px) & (u < WIDTH - 1 - margin_px)
+            & (v > margin_px) & (v < HEIGHT - 1 - margin_px))
+
+
+def row_cameras():
+    """Six cameras 5-6 m in front of a 2 m line along x (its neighbour beyond, 2.15-4 m)."""
+    line = np.array([[0.0, 0.5, 5.0], [2.0, 0.5, 5.0]])
+    neighbour = np.array([[2.15, 0.5, 5.0], [4.0, 0.5, 5.0]])
+    centres = np.column_stack([np.linspace(-0.5, 1.5, 6), np.zeros(6), np.linspace(-0.5, 0.5, 6)])
+    look_at = np.array([1.5, 0.5, 5.0])
+    rotations, centres, _ = exact_views(line, centres, look_at)
+    return line, neighbour, rotations, centres, look_at
+
+
+def test_merged_collinear_neighbour_is_voted_out_by_the_views_that_saw_the_gap():
+    # A detector merges a line with its collinear neighbour across a small gap in two of the
+    # views (LSD on the room's split edges did this): those views run on to 4 m; the other
+    # four looked at that part and saw the line end at 2 m. The old rule (no image size)
+    # takes the second most outward view; the vote takes the line's own end.
+    line, neighbour, rotations, centres, look_at = row_cameras()
+    assert in_image(rotations, centres, neighbour[1]).all()  # every view looked there
+    merged = np.array([line[0], neighbour[1]])
+    segments = np.array([exact_views(merged if i < 2 else line, centres[i:i + 1], look_at)[2][0]
+                         for i in range(6)])
+    d, m = plucker(line)
+    exact = ExtentConfig(inward_bias_px=0.0)
+    old = line_extent(K, rotations, centres, segments, d, m, exact)
+    np.testing.assert_allclose(old.endpoints_world, merged, atol=1e-6)
+    (voted,) = line_extents(K, rotations, centres, segments, np.zeros(6, dtype=int),
+                            d[None], m[None], exact, image_size=IMAGE)
+    np.testing.assert_allclose(voted.endpoints_world, line, atol=1e-6)
+    assert voted.views_used[1] == 4  # the four that saw the end
+    # Three merged views against two: the merge has the majority and stays.
+    majority = np.array([exact_views(merged if i < 3 else line, centres[i:i + 1], look_at)[2][0]
+                         for i in range(5)])
+    (kept,) = line_extents(K, rotations[:5], centres[:5], majority, np.zeros(5, dtype=int),
+                           d[None], m[None], exact, image_size=IMAGE)
+    np.testing.assert_allclose(kept.endpoints_world, merged, atol=1e-6)
+
+
+def test_views_that_did_not_look_at_an_end_do_not_vote_against_it():
+    # The line leaves the image of four views (their detections stop at the border): only
+    # the two views that saw the end place it, and no view that could not see it pulls it in.
+    line = np.array([[0.0, 0.5, 2.0], [3.0, 0.5, 2.0]])
+    centres = np.column_stack([np.linspace(0.0, 2.0, 6), np.zeros(6), np.zeros(6)])
+    ahead = np.array([0.0, 0.5, 2.0])  # each camera looks straight on, 2 m from the line
+    rotations = np.array([exact_views(line, c[None], c + ahead)[0][0] for c in centres])
+    seen = in_image(rotations, centres, line[1], margin_px=0.0)
+    rows = []
+    for rotation, centre, sees in zip(rotations, centres, seen, strict=True):
+        end = 1.0
+        if not sees:  # the part of the line inside the image, to 1 px off the border
+            lo, hi = 0.0, 1.0
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                point = line[0] + mid * (line[1] - line[0])
+                ok = in_image(rotation[None], centre[None], point, margin_px=1.0)[0]
+                lo, hi = (mid, hi) if ok else (lo, mid)
+            end = lo
+        part = np.array([line[0], line[0] + end * (line[1] - line[0])])
+        rows.append(exact_views(part, centre[None], centre + ahead)[2][0])
+    assert 2 <= seen.sum() <= 3
+    d, m = plucker(line)
+    exact = ExtentConfig(inward_bias_px=0.0)
+    (extent,) = line_extents(K, rotations, centres, np.array(rows), np.zeros(6, dtype=int),
+                             d[None], m[None], exact, image_size=IMAGE)
+    np.testing.assert_allclose(extent.endpoints_world, line, atol=1e-6)
+
+
+def test_fragments_of_one_frame_vote_once():
+    # Three views of the line, each detected as two fragments with a gap in the middle.
+    # Counted row by row, the inner fragment ends contradict each end as much as the views
+    # that saw it support it, and the ends move in; one vote per frame keeps them.
+    line, _, rotations, centres, look_at = row_cameras()
+    rows, frames, cams = [], [], []
+    for i in range(3):
+        pieces = [
+            np.array([line[0], line[0] + 0.45 * (line[1] - line[0])]),
+            np.array([line[0] + 0.55 * (line[1] - line[0]), line[1]])]
+        for piece in pieces:
+            rows.append(exact_views(piece, centres[i:i + 1], look_at)[2][0])
+            frames.append(i)
+            cams.append(i)
+    cams = np.array(cams)
+    d, m = plucker(line)
+    exact = ExtentConfig(inward_bias_px=0.0)
+    args = (K, rotations[cams], centres[cams], np.array(rows), np.zeros(len(rows), dtype=int),
+            d[None], m[None], exact)
+    (by_frame,) = line_extents(*args, image_size=IMAGE, view_frames=np.array(frames))
+    np.testing.assert_allclose(by_frame.endpoints_world, line, atol=1e-6)
+    (by_row,) = line_extents(*args, image_size=IMAGE)
+    assert by_row.length_m < 0.9 * 2.0
