@@ -49,7 +49,11 @@ With the log (``evaluate_map(…, log=(header, frames))``):
   ``correct_observations_removed`` the fraction of the correct observations of mapped lines
   that the map lists as removed. Without labels the wrong-association metrics are NaN/None and
   "correct" falls back to the geometric test of the estimable note (both endpoints within
-  max(3 px, 4σ) of the true line's projection).
+  max(3 px, 4σ) of the true line's projection). A wrong association that *passes* that test
+  (its segment lies on the projection of the line whose id it carries, at the true pose: the
+  simulator swapped the ids of two segments along one image line) no backend can tell from
+  the data: ``wrong_associations_separable`` counts the others and
+  ``separable_wrong_associations_out`` is the fraction of those not in the final map.
 
 Every log-based field is NaN (``None`` in JSON, and for counts) without the log.
 """
@@ -127,6 +131,8 @@ class EvaluationReport:
     endpoint_error_m_median_estimable: float = math.nan
     wrong_associations: int | None = None
     wrong_associations_out: float = math.nan
+    wrong_associations_separable: int | None = None
+    separable_wrong_associations_out: float = math.nan
     correct_observations_removed: float = math.nan
 
     def to_json(self) -> dict:
@@ -450,15 +456,17 @@ def _outlier_metrics(line_map: LineMap, groundtruth: GroundTruth, frames: Sequen
     on_mapped = np.isin(track, np.array([line.id for line in line_map.lines], dtype=np.int64))
     in_map = on_mapped & ~removed
 
+    # the geometric test (estimable note, step 1), by (frame, row)
+    correct_keys = table.frame[table.correct] * span + table.row[table.correct]
+    fits = np.isin(frame_idx * span + row_idx, correct_keys)
     if labels is not None:
         label = np.concatenate(label_parts) if label_parts else np.zeros(0, dtype=np.int64)
         wrong = track != label
         correct = ~wrong
+        separable = wrong & ~fits
     else:
-        wrong = None
-        # the geometric test (estimable note, step 1), by (frame, row)
-        correct_keys = table.frame[table.correct] * span + table.row[table.correct]
-        correct = np.isin(frame_idx * span + row_idx, correct_keys)
+        wrong = separable = None
+        correct = fits
 
     def fraction(numerator: np.ndarray, denominator: np.ndarray) -> float:
         count = int(denominator.sum())
@@ -467,5 +475,8 @@ def _outlier_metrics(line_map: LineMap, groundtruth: GroundTruth, frames: Sequen
     return {
         "wrong_associations": None if wrong is None else int(wrong.sum()),
         "wrong_associations_out": math.nan if wrong is None else fraction(~in_map, wrong),
+        "wrong_associations_separable": None if separable is None else int(separable.sum()),
+        "separable_wrong_associations_out":
+            math.nan if separable is None else fraction(~in_map, separable),
         "correct_observations_removed": fraction(removed, correct & on_mapped),
     }

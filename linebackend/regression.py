@@ -272,6 +272,7 @@ _LOG_METRICS = (
     "mapped_not_estimable",
     "max_extent_excess_m",
     "wrong_associations_out",
+    "separable_wrong_associations_out",
     "correct_observations_removed",
     "mapped_not_estimable_flagged_weak",
 )

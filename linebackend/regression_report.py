@@ -125,6 +125,7 @@ _COVERAGE_COLUMNS = (
     ("of them flagged weak", "mapped_not_estimable_flagged_weak", False),
     ("angle median, estimable [°]", "line_angle_deg_median_estimable", False),
     ("wrong associations out", "wrong_associations_out", True),
+    ("separable ones out", "separable_wrong_associations_out", True),
     ("correct observations removed", "correct_observations_removed", True),
     ("max extent excess [m]", "max_extent_excess_m", False),
 )

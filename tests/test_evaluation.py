@@ -184,7 +184,7 @@ def _with_quality(line, quality):
         return line
 
 
-def _outlier_scene(labels=True, removed=((1, 1),)):
+def _outlier_scene(labels=True, removed=((1, 1),), inseparable=False):
     """8 views on an arc; rows (track id, label): see the test for what each frame holds."""
     angles = np.radians(np.linspace(-45.0, 45.0, 8)) - math.pi / 2
     poses = {i: _look_at((5 * math.cos(a), 5 * math.sin(a), 1.0)) for i, a in enumerate(angles)}
@@ -200,6 +200,8 @@ def _outlier_scene(labels=True, removed=((1, 1),)):
             rows.append((0, 1, _segment(pose, 1)))  # wrong association on a mapped line: kept
         if i == 3:
             rows.append((1, 0, _segment(pose, 0)))  # wrong association on an unmapped line
+        if inseparable and i == 5:  # labelled line 1, but the segment lies on line 0
+            rows.append((0, 1, _segment(pose, 0)))
         rows.append((-1, -1, [5.0, 400.0, 80.0, 420.0]))  # clutter, not associated
         frames.append(Frame(i, 0.1 * i, pose, None, np.array([r[0] for r in rows]),
                             np.array([r[2] for r in rows], dtype=float)))
@@ -244,6 +246,25 @@ def test_estimable_coverage_endpoints_extents_and_outliers_of_a_hand_made_map():
     assert rep.correct_observations_removed == pytest.approx(0.1)
     js = rep.to_json()
     assert js["estimable_coverage"] == 0.5 and js["wrong_associations"] == 2
+
+
+def test_a_wrong_association_on_its_line_projection_is_not_separable():
+    # Frame 5 gets a segment labelled line 1 that lies exactly on line 0's projection, with
+    # track id 0: wrong by the label, but nothing in the data tells it from line 0's own.
+    header, frames, gt, line_map = _outlier_scene(inseparable=True)
+    rep = evaluate_map(line_map, gt, log=(header, frames))
+    assert rep.wrong_associations == 3 and rep.wrong_associations_out == pytest.approx(1 / 3)
+    # separable: (0, 3) on mapped line 0, kept; (3, 2) on unmapped line 1, out
+    assert rep.wrong_associations_separable == 2
+    assert rep.separable_wrong_associations_out == 0.5
+    # without it both wrong associations of the scene are separable
+    header, frames, gt, line_map = _outlier_scene()
+    rep = evaluate_map(line_map, gt, log=(header, frames))
+    assert rep.wrong_associations_separable == 2 and rep.separable_wrong_associations_out == 0.5
+    header, frames, gt, line_map = _outlier_scene(labels=False)
+    unlabelled = evaluate_map(line_map, gt, log=(header, frames))
+    assert unlabelled.wrong_associations_separable is None
+    assert math.isnan(unlabelled.separable_wrong_associations_out)
 
 
 def test_removed_wrong_association_counts_as_out_and_no_log_means_no_values():

@@ -42,6 +42,8 @@ _LOG_ROWS = (
     ("endpoint median, estim. [m]", "endpoint_error_m_median_estimable", "{:.4f}"),
     ("wrong associations", "wrong_associations", "{:d}"),
     ("  of them out of the map", "wrong_associations_out", "{:.3f}"),
+    ("  separable (off their line)", "wrong_associations_separable", "{:d}"),
+    ("  of those out of the map", "separable_wrong_associations_out", "{:.3f}"),
     ("correct observations removed", "correct_observations_removed", "{:.4f}"),
 )
 
