@@ -26,7 +26,7 @@ import numpy as np
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key, values_subset
 from linebackend.geometry import world_tangent_D_anchored_tangent
 from linebackend.graph import CHI2_2DOF, POSE_DOF, GraphBuilder
-from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt
+from linebackend.levenberg_marquardt import LMParams, bound_block_steps, levenberg_marquardt
 from linebackend.tracks import TrackReason
 
 #: Dimension of the line tangent [θ (3), φ (1)].
@@ -52,6 +52,9 @@ class BatchConfig:
     #: see :class:`linebackend.levenberg_marquardt.LMParams`
     lambda_schedule: str = "nielsen"
     diagonal_damping: bool = True
+    #: trust region per landmark (rad, |(θ, φ)| of its step), as the iSAM2 mode's
+    #: ``final_max_line_step`` (:class:`linebackend.isam.IsamConfig`); ``None``: off
+    max_line_step: float | None = 0.2
     outlier_rounds: int = 2
     outlier_chi2: float = CHI2_2DOF[0.999]
     readmit_chi2: float = CHI2_2DOF[0.99]
@@ -86,9 +89,16 @@ def active_graph(builder: GraphBuilder) -> gtsam.NonlinearFactorGraph:
     return graph
 
 
-def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, frames=()):
+def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, frames=(),
+              lines=()):
     """LM (:mod:`linebackend.levenberg_marquardt`); appends the cost after every iteration."""
     pose_keys = [pose_key(f) for f in frames]
+    blocks = [(line_u_key(j), line_w_key(j)) for j in lines]
+
+    def bound_step(delta: gtsam.VectorValues) -> gtsam.VectorValues:
+        if config.max_line_step is None:
+            return delta
+        return bound_block_steps(delta, blocks, config.max_line_step)
 
     def poses_settled(delta: gtsam.VectorValues) -> bool:
         tol = config.pose_step_tol
@@ -108,6 +118,7 @@ def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, fra
         on_iteration=on_iteration,
         frozen=frozen,
         step_converged=poses_settled,
+        bound_step=bound_step,
     )
     costs.extend(result.costs)
     return result.values, result.iterations
@@ -176,7 +187,7 @@ def run_batch(
             initial_error = float(graph.error(values))
             costs.append(initial_error)
         estimate, its = _optimise(graph, values, config, costs, on_iteration,
-                                  builder.batch.frozen, builder.frames)
+                                  builder.batch.frozen, builder.frames, builder.landmarks())
         iterations += its
         if round_index == config.outlier_rounds:
             break

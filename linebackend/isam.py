@@ -50,7 +50,12 @@ import numpy as np
 from linebackend.errors import LineBackendError
 from linebackend.factors.keys import copy_value, line_u_key, line_w_key, pose_key, values_subset
 from linebackend.graph import CHI2_2DOF, GraphBuilder
-from linebackend.levenberg_marquardt import LMParams, is_indeterminant, levenberg_marquardt
+from linebackend.levenberg_marquardt import (
+    LMParams,
+    bound_block_steps,
+    is_indeterminant,
+    levenberg_marquardt,
+)
 from linebackend.tracks import TrackReason, TrackState
 from linebackend.types import Frame
 
@@ -127,6 +132,12 @@ class IsamConfig:
     #: and without them :meth:`finish` rebuilds no ISAM2.
     final_gauss_newton_steps: int | None = None
     final_diagonal_damping: bool = True
+    #: Trust region per landmark in the final LM: a line's step is shortened to this norm of
+    #: its tangent (θ, φ) in rad (``None``: off). One badly conditioned line's overlong step
+    #: otherwise fails the model test of the whole step and raises the one λ of every
+    #: variable (measured, growing warehouse 1000 frames: one line's 1.2 rad steps were
+    #: rejected six times, λ 1e-5 → 7, and the well-modelled pose steps that followed crawled).
+    final_max_line_step: float | None = 0.2
     #: Gate-and-readmit rounds of :meth:`finish` (each converges again; they stop as soon as a
     #: round changes nothing). Multi-pass tracks need several: what the online gate removed
     #: on the second pass before the loop closure comes back a part at a time as the lines
@@ -452,7 +463,8 @@ class IsamRunner:
         )
         try:
             lm = levenberg_marquardt(graph, values, params, frozen=self.builder.batch.frozen,
-                                     step_converged=self._poses_settled)
+                                     step_converged=self._poses_settled,
+                                     bound_step=self._bound_line_steps)
         except RuntimeError as exc:
             if not is_indeterminant(exc):
                 raise
@@ -498,6 +510,14 @@ class IsamRunner:
         if self._stiff:
             tol *= (self.builder.pixel_sigma / self.builder.gate_sigma) ** 2
         return tol
+
+    def _bound_line_steps(self, delta: gtsam.VectorValues) -> gtsam.VectorValues:
+        """Shorten each landmark's step to at most ``final_max_line_step`` (rad, |(θ, φ)|)."""
+        limit = self.config.final_max_line_step
+        if limit is None:
+            return delta
+        blocks = [(line_u_key(j), line_w_key(j)) for j in self.builder.landmarks()]
+        return bound_block_steps(delta, blocks, limit)
 
     def _poses_settled(self, delta: gtsam.VectorValues) -> bool:
         """Whether an LM step moved no pose by more than ``final_pose_step_tol``."""

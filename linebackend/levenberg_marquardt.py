@@ -99,6 +99,26 @@ def _not_frozen(values: gtsam.Values) -> AbstractContextManager:  # noqa: ARG001
     return contextlib.nullcontext()
 
 
+def bound_block_steps(delta: gtsam.VectorValues, blocks, limit: float) -> gtsam.VectorValues:
+    """Shorten each block's part of ``delta`` to at most ``limit`` (Euclidean norm).
+
+    ``blocks`` are tuples of keys (e.g. a line landmark's ``U`` and ``W``); a block whose
+    keys are not all in ``delta`` is left alone. ``delta`` is modified and returned.
+    """
+    shortened = gtsam.VectorValues()
+    for keys in blocks:
+        if not all(delta.exists(key) for key in keys):
+            continue
+        parts = [delta.at(key) for key in keys]
+        norm = float(np.sqrt(sum(float(part @ part) for part in parts)))
+        if norm > limit:
+            for key, part in zip(keys, parts, strict=True):
+                shortened.insert(key, part * (limit / norm))
+    if shortened.size():
+        delta.update(shortened)
+    return delta
+
+
 def levenberg_marquardt(
     graph: gtsam.NonlinearFactorGraph,
     initial: gtsam.Values,
@@ -106,6 +126,7 @@ def levenberg_marquardt(
     on_iteration: Callable[[gtsam.Values], None] | None = None,
     frozen: Callable[[gtsam.Values], AbstractContextManager] | None = None,
     step_converged: Callable[[gtsam.VectorValues], bool] | None = None,
+    bound_step: Callable[[gtsam.VectorValues], gtsam.VectorValues] | None = None,
 ) -> LMResult:
     """Minimise ``graph.error`` from ``initial`` (see the module docstring).
 
@@ -116,7 +137,9 @@ def levenberg_marquardt(
     ``step_converged(delta)``, if given, must also hold for the absolute tolerance to stop LM
     (e.g. the poses no longer move: a cost that decreases slowly while the trajectory still
     moves along a weakly constrained direction is not converged); the relative tolerance
-    stops it regardless.
+    stops it regardless. ``bound_step(delta)``, if given, may shorten parts of each solved
+    step (a trust region per block of variables, e.g. :func:`bound_block_steps`); the step
+    taken, its predicted decrease and its fidelity are then those of the shortened step.
     """
     if frozen is None:
         frozen = _not_frozen
@@ -160,6 +183,8 @@ def levenberg_marquardt(
                 if not is_indeterminant(exc):
                     raise
                 delta = None
+            if delta is not None and bound_step is not None:
+                delta = bound_step(delta)
             if delta is not None:
                 candidate = values.retract(delta)
                 new_error = graph_error(candidate)

@@ -6,7 +6,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt
+from linebackend.levenberg_marquardt import LMParams, bound_block_steps, levenberg_marquardt
 
 
 def bundle_problem(seed: int):
@@ -154,3 +154,43 @@ def test_unknown_lambda_schedule_is_an_error():
     graph, initial = bundle_problem(0)
     with pytest.raises(ValueError, match="lambda_schedule"):
         levenberg_marquardt(graph, initial, LMParams(lambda_schedule="nope"))
+
+
+def test_bound_block_steps_shortens_only_the_long_blocks():
+    delta = gtsam.VectorValues()
+    delta.insert(1, np.array([3.0, 0.0, 4.0]))  # block (1, 2): norm √(25 + 144) = 13
+    delta.insert(2, np.array([12.0]))
+    delta.insert(3, np.array([0.1, 0.1, 0.0]))  # block (3, 4): short, unchanged
+    delta.insert(4, np.array([0.05]))
+    delta.insert(5, np.array([7.0, 0.0, 0.0]))  # not in a block
+    delta.insert(6, np.array([9.0]))  # block (6, 7): key 7 absent, left alone
+    out = bound_block_steps(delta, [(1, 2), (3, 4), (6, 7)], 0.5)
+    np.testing.assert_allclose(out.at(1), np.array([3.0, 0.0, 4.0]) * 0.5 / 13.0)
+    np.testing.assert_allclose(out.at(2), [12.0 * 0.5 / 13.0])
+    assert np.hypot(np.linalg.norm(out.at(1)), out.at(2)[0]) == pytest.approx(0.5)
+    np.testing.assert_array_equal(out.at(3), [0.1, 0.1, 0.0])
+    np.testing.assert_array_equal(out.at(5), [7.0, 0.0, 0.0])
+    np.testing.assert_array_equal(out.at(6), [9.0])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_bounded_points_reach_gtsams_optimum_with_every_step_in_its_bound(seed):
+    # The bundle problem's points start 0.3 m off; with each point's step bounded to 5 cm
+    # LM needs more iterations but must end at GTSAM's optimum, and no accepted step may
+    # move a point by more than the bound.
+    graph, initial = bundle_problem(seed)
+    points = [gtsam.symbol("l", j) for j in range(30)]
+    reference = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
+    seen = [initial]
+    bounded = levenberg_marquardt(
+        graph, initial, LMParams(max_iterations=200, relative_error_tol=1e-10,
+                                 absolute_error_tol=1e-10),
+        on_iteration=seen.append,
+        bound_step=lambda delta: bound_block_steps(delta, [(k,) for k in points], 0.05))
+    steps = [max(np.linalg.norm(b.atPoint3(k) - a.atPoint3(k)) for k in points)
+             for a, b in zip(seen, seen[1:], strict=False)]
+    assert max(steps) <= 0.05 + 1e-12
+    assert max(steps) == pytest.approx(0.05)  # the bound was active
+    assert bounded.error == pytest.approx(graph.error(reference), rel=1e-6)
+    for k in points:
+        np.testing.assert_allclose(bounded.values.atPoint3(k), reference.atPoint3(k), atol=1e-5)
