@@ -289,17 +289,22 @@ def _robust_ends(
     bound = np.full(lines, np.nan)
     bound[present] = upper[order[starts[present] + rank[present]]]
     active = present & (rank < counts - 1)
-    steps = 0
-    while contradictions is not None and active.any() and steps < config.max_vote_steps:
-        # Step 4: a candidate as many views contradict as support moves one view inwards.
-        against = contradictions(bound, active)
-        move = active & (against >= rank + 1)
-        if not move.any():
-            break
-        rank[move] += 1
-        bound[move] = upper[order[starts[move] + rank[move]]]
-        active = move & (rank < counts - 1)
-        steps += 1
+    # Step 4, the candidates of a few ranks at once (the same result as one rank at a time:
+    # the first rank from the start that fewer views contradict than support is taken).
+    last = np.minimum(counts - 1, rank + int(config.max_vote_steps))
+    while contradictions is not None and active.any():
+        ranks = np.minimum(rank[:, None] + np.arange(_VOTE_WINDOW)[None, :], last[:, None])
+        candidates = np.full((lines, _VOTE_WINDOW), np.nan)
+        candidates[active] = upper[order[starts[active, None] + ranks[active]]]
+        against = contradictions(candidates, active)
+        accept = (against < ranks + 1) | (ranks == last[:, None])
+        found = accept.any(axis=1)
+        first = np.argmax(accept, axis=1)
+        take = active & found
+        rank[take] = ranks[take, first[take]]
+        rank[active & ~found] = ranks[active & ~found, -1] + 1
+        bound[active] = upper[order[starts[active] + rank[active]]]
+        active = active & ~found
     row_bound = bound[groups]
     used = (x - kappa * sigma <= row_bound) & (upper >= row_bound)
     weights = np.where(used, 1.0 / np.square(sigma), 0.0)
@@ -309,6 +314,10 @@ def _robust_ends(
         value = weighted / total
         value_sigma = 1.0 / np.sqrt(total)
     return value, value_sigma, np.bincount(groups, used, minlength=lines)
+
+
+#: Candidate ranks step 4 tests in one pass.
+_VOTE_WINDOW = 8
 
 
 class _Vote:
@@ -338,30 +347,36 @@ class _Vote:
             self.keys = self.keys.reshape(-1)
 
     def __call__(self, bound: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """Per line and candidate: the views that contradict ``bound`` ``(lines, k)``."""
         rows = np.flatnonzero(active[self.groups])
         g = self.groups[rows]
-        b = bound[g]
-        point = self.p0[g] + (self.sign * b)[:, None] * self.directions[g]
-        camera = np.einsum("nji,nj->ni", self.rotations[rows], point - self.centres[rows])
+        b = bound[g]  # (n, k)
+        point = self.p0[g][:, None, :] + (self.sign * b)[..., None] * self.directions[g][:, None, :]
+        camera = np.einsum("nji,nkj->nki", self.rotations[rows],
+                           point - self.centres[rows][:, None, :])
         pixel = camera @ self.K.T
-        z = pixel[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            u = pixel[:, 0] / z
-            v = pixel[:, 1] / z
-        seen = ((camera[:, 2] > self.min_depth)
+            u = pixel[..., 0] / pixel[..., 2]
+            v = pixel[..., 1] / pixel[..., 2]
+        seen = ((camera[..., 2] > self.min_depth)
                 & (u >= self.margin) & (u <= self.width - 1.0 - self.margin)
                 & (v >= self.margin) & (v <= self.height - 1.0 - self.margin))
-        inward = self.inner[rows] > b
+        inward = self.inner[rows][:, None] > b
+        out = np.zeros((self.lines, b.shape[1]), dtype=np.int64)
         if self.keys is None:
-            return np.bincount(g, seen & inward, minlength=self.lines)
+            for column in range(b.shape[1]):
+                out[:, column] = np.bincount(g, seen[:, column] & inward[:, column],
+                                             minlength=self.lines)
+            return out
         keys = self.keys[rows]
         size = int(self.keys.max()) + 1
-        reached = np.bincount(keys, ~inward, minlength=size) > 0
-        looked = np.bincount(keys, seen, minlength=size) > 0
         key_group = np.zeros(size, dtype=np.int64)
         key_group[keys] = g
-        against = looked & ~reached
-        return np.bincount(key_group[against], minlength=self.lines)
+        for column in range(b.shape[1]):
+            reached = np.bincount(keys, ~inward[:, column], minlength=size) > 0
+            looked = np.bincount(keys, seen[:, column], minlength=size) > 0
+            out[:, column] = np.bincount(key_group[looked & ~reached], minlength=self.lines)
+        return out
 
 
 def _fallback_ends(
