@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from linebackend.datasets.synthetic import ObservationConfig, simulate
-from linebackend.factors.keys import line_u_key
+from linebackend.factors.keys import line_u_key, pose_key
 from linebackend.graph import GraphBuilder
 from linebackend.isam import IsamRunner, _EstimateReader
+from linebackend.levenberg_marquardt import bound_block_steps
 
 
 @pytest.fixture(scope="module")
@@ -140,3 +141,42 @@ def test_track_excluded_sets_follow_the_states(warehouse_log):
         assert track.excluded == expected
         some += len(expected)
     assert some > 0
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_trust_region_per_landmark_changes_the_path_not_the_optimum(seed, monkeypatch):
+    # The final LM with each line's step bounded and without: on a room log both end at the
+    # same optimum (same landmarks, cost and poses); the bound only shortens the steps on the
+    # way (IsamConfig.final_max_line_step; 0.02 rad here, so that it surely acts).
+    import linebackend.isam as isam_module
+    from linebackend.isam import IsamConfig
+
+    shortened = []
+
+    def counting(delta, blocks, limit):
+        shortened.append(sum(
+            float(np.sqrt(sum(float(delta.at(k) @ delta.at(k)) for k in keys))) > limit
+            for keys in blocks if all(delta.exists(k) for k in keys)))
+        return bound_block_steps(delta, blocks, limit)
+
+    monkeypatch.setattr(isam_module, "bound_block_steps", counting)
+    log = simulate("room", frames=40, seed=seed, config=ObservationConfig(outlier_rate=0.05))
+    runs = []
+    for bound in (0.02, None):
+        builder = GraphBuilder(log.header)
+        runner = IsamRunner(builder, IsamConfig(
+            final_max_line_step=bound, final_relative_tol=1e-9, final_absolute_tol=1e-6,
+            final_relinearizations=200))
+        for frame in log.frames:
+            runner.step(frame)
+        runner.finish()
+        graph = runner._active_graph()
+        runs.append((builder, runner.estimate, float(graph.error(runner.estimate))))
+    assert sum(shortened) > 0  # the bound acted
+    (b_bounded, bounded, cost_bounded), (b_free, free, cost_free) = runs
+    assert sorted(b_bounded.landmarks()) == sorted(b_free.landmarks())
+    assert cost_bounded == pytest.approx(cost_free, rel=1e-6)
+    for frame in b_free.frames:
+        key = pose_key(frame)
+        assert np.linalg.norm(bounded.atPose3(key).translation()
+                              - free.atPose3(key).translation()) < 1e-4
