@@ -90,7 +90,7 @@ def active_graph(builder: GraphBuilder) -> gtsam.NonlinearFactorGraph:
 
 
 def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, frames=(),
-              lines=()):
+              lines=(), error_of=None):
     """LM (:mod:`linebackend.levenberg_marquardt`); appends the cost after every iteration."""
     pose_keys = [pose_key(f) for f in frames]
     blocks = [(line_u_key(j), line_w_key(j)) for j in lines]
@@ -119,6 +119,7 @@ def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, fra
         frozen=frozen,
         step_converged=poses_settled,
         bound_step=bound_step,
+        error_of=error_of,
     )
     costs.extend(result.costs)
     return result.values, result.iterations
@@ -176,18 +177,24 @@ def run_batch(
     initial_error = None
     for round_index in range(config.outlier_rounds + 1):
         graph = active_graph(builder)
+        others = builder.other_factors_graph()  # the graph's error: these + the line factors
         values = values_subset(estimate, graph.keyVector())
         if config.fix_poses:
             noise = gtsam.noiseModel.Isotropic.Sigma(POSE_DOF, config.fixed_pose_sigma)
             for f in builder.frames:
                 key = pose_key(f)
                 if values.exists(key):
-                    graph.add(gtsam.PriorFactorPose3(key, initial.atPose3(key), noise))
+                    prior = gtsam.PriorFactorPose3(key, initial.atPose3(key), noise)
+                    graph.add(prior)
+                    others.add(prior)
         if initial_error is None:
             initial_error = float(graph.error(values))
             costs.append(initial_error)
-        estimate, its = _optimise(graph, values, config, costs, on_iteration,
-                                  builder.batch.frozen, builder.frames, builder.landmarks())
+        estimate, its = _optimise(
+            graph, values, config, costs, on_iteration, builder.batch.frozen, builder.frames,
+            builder.landmarks(),
+            error_of=lambda at, others=others: float(others.error(at))
+            + builder.line_factors_cost(at))
         iterations += its
         if round_index == config.outlier_rounds:
             break

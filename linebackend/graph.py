@@ -1067,6 +1067,38 @@ class GraphBuilder:
                                     self._rec_segment.view[record_indices],
                                     estimate) / self.gate_sigma**2
 
+    def line_factors_cost(self, values: gtsam.Values) -> float:
+        """Return the summed error of the active line factors at ``values`` (one numpy pass).
+
+        The same number as GTSAM's ``graph.error(values)`` over those factors (each factor's
+        error is its noise model's loss of the whitened endpoint distances: ``½ r²``, Huber
+        ``k (r − k/2)`` beyond k, Cauchy ``k²/2 log(1 + r²/k²)``; tested against GTSAM), without a
+        Python callback per factor: on a 1500-frame log the final LM's error evaluations were
+        30 % of its time (3.6 M callbacks).
+        """
+        records = self.active_line_records()
+        if not len(records):
+            return 0.0
+        squared = self._squared_errors(self._rec_frame.view[records], self._rec_line.view[records],
+                                       self._rec_segment.view[records], values)
+        r = np.sqrt(squared) / self.pixel_sigma
+        k = self.config.robust_threshold * self.gate_sigma / self.pixel_sigma
+        kernel = self.config.robust_kernel
+        if kernel is RobustKernel.HUBER:
+            loss = np.where(r <= k, 0.5 * r * r, k * (r - 0.5 * k))
+        elif kernel is RobustKernel.CAUCHY:
+            loss = 0.5 * k * k * np.log1p((r / k) ** 2)
+        else:
+            loss = 0.5 * r * r
+        return float(np.sum(loss))
+
+    def other_factors_graph(self) -> gtsam.NonlinearFactorGraph:
+        """Return the active factors that are not line factors (odometry, priors, ...)."""
+        graph = gtsam.NonlinearFactorGraph()
+        for index in np.flatnonzero(self._rec_active.view & ~self._rec_is_line.view):
+            graph.add(self.records[int(index)].factor)
+        return graph
+
     def squared_errors_px(self, pairs: list[tuple[int, int]], estimate: gtsam.Values) -> np.ndarray:
         """``|e|²`` in px² (both endpoints) of observations ``(line_id, obs)`` at ``estimate``."""
         if not pairs:

@@ -464,7 +464,8 @@ class IsamRunner:
         try:
             lm = levenberg_marquardt(graph, values, params, frozen=self.builder.batch.frozen,
                                      step_converged=self._poses_settled,
-                                     bound_step=self._bound_line_steps)
+                                     bound_step=self._bound_line_steps,
+                                     error_of=self._graph_error_function())
         except RuntimeError as exc:
             if not is_indeterminant(exc):
                 raise
@@ -510,6 +511,12 @@ class IsamRunner:
         if self._stiff:
             tol *= (self.builder.pixel_sigma / self.builder.gate_sigma) ** 2
         return tol
+
+    def _graph_error_function(self):
+        """``graph.error`` of the active graph: the line factors in numpy, the rest by GTSAM."""
+        builder = self.builder
+        others = builder.other_factors_graph()
+        return lambda values: float(others.error(values)) + builder.line_factors_cost(values)
 
     def _bound_line_steps(self, delta: gtsam.VectorValues) -> gtsam.VectorValues:
         """Shorten each landmark's step to at most ``final_max_line_step`` (rad, |(θ, φ)|)."""

@@ -127,6 +127,7 @@ def levenberg_marquardt(
     frozen: Callable[[gtsam.Values], AbstractContextManager] | None = None,
     step_converged: Callable[[gtsam.VectorValues], bool] | None = None,
     bound_step: Callable[[gtsam.VectorValues], gtsam.VectorValues] | None = None,
+    error_of: Callable[[gtsam.Values], float] | None = None,
 ) -> LMResult:
     """Minimise ``graph.error`` from ``initial`` (see the module docstring).
 
@@ -140,11 +141,15 @@ def levenberg_marquardt(
     stops it regardless. ``bound_step(delta)``, if given, may shorten parts of each solved
     step (a trust region per block of variables, e.g. :func:`bound_block_steps`); the step
     taken, its predicted decrease and its fidelity are then those of the shortened step.
+    ``error_of(values)``, if given, computes ``graph.error(values)`` (e.g. without a Python
+    callback per factor); it must be the same function.
     """
     if frozen is None:
         frozen = _not_frozen
 
     def graph_error(at: gtsam.Values) -> float:
+        if error_of is not None:
+            return float(error_of(at))
         with frozen(at):
             return float(graph.error(at))
 

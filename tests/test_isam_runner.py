@@ -180,3 +180,33 @@ def test_trust_region_per_landmark_changes_the_path_not_the_optimum(seed, monkey
         key = pose_key(frame)
         assert np.linalg.norm(bounded.atPose3(key).translation()
                               - free.atPose3(key).translation()) < 1e-4
+
+
+@pytest.mark.parametrize("kernel", ["none", "huber", "cauchy"])
+@pytest.mark.parametrize("anchor_lines", [True, False])
+@pytest.mark.parametrize("noise_free", [False, True])
+def test_numpy_graph_error_equals_gtsams(kernel, anchor_lines, noise_free):
+    # The final LM's error (line factors in one numpy pass, the rest by GTSAM) against
+    # GTSAM's graph.error over every active factor, at an unconverged estimate with wrong
+    # associations (residuals in both branches of the kernels); σ = 0 logs use the σ floor.
+    from linebackend.graph import GraphConfig, RobustKernel
+    from linebackend.isam import IsamConfig
+
+    config = (ObservationConfig.noise_free(odometry_sigma=ObservationConfig().odometry_sigma)
+              if noise_free else ObservationConfig(outlier_rate=0.1))
+    log = simulate("room", frames=25, seed=3, config=config)
+    builder = GraphBuilder(log.header, GraphConfig(robust_kernel=RobustKernel(kernel),
+                                                   anchor_lines=anchor_lines))
+    runner = IsamRunner(builder, IsamConfig())
+    for frame in log.frames:
+        runner.step(frame)
+    values = gtsam.Values(runner.estimate)
+    rng = np.random.default_rng(0)
+    for line_id in builder.landmarks()[::2]:  # move some lines: larger residuals
+        key = line_u_key(line_id)
+        values.update(key, values.atRot3(key).retract(rng.normal(0, 0.05, 3)))
+    graph = runner._active_graph()
+    with builder.batch.frozen(values):
+        reference = float(graph.error(values))
+    assert reference > 0
+    assert runner._graph_error_function()(values) == pytest.approx(reference, rel=1e-12)
