@@ -167,9 +167,12 @@ def levenberg_marquardt(
     start_zero = values.zeroVectors()
     units = {dim: gtsam.noiseModel.Unit.Create(dim)
              for dim in {start_zero.at(key).shape[0] for key in keys}}
+    ordering = None
     while result.iterations < params.max_iterations:
         with frozen(values):
             linear = graph.linearize(values)
+        if ordering is None:  # the graph's structure is fixed: one COLAMD ordering for all solves
+            ordering = gtsam.Ordering.ColamdGaussianFactorGraph(linear)
         zero = values.zeroVectors()
         # Per variable: sqrt(D), and the constant parts of its damping factor.
         damping = [(key, np.sqrt(d), np.zeros(d.shape[0]), units[d.shape[0]])
@@ -183,7 +186,7 @@ def levenberg_marquardt(
                 damped.add(gtsam.JacobianFactor(key, np.diag(root_lambda * root_d), zeros, unit))
             result.solves += 1
             try:
-                delta = damped.optimize()
+                delta = damped.optimize(ordering)
             except RuntimeError as exc:
                 if not is_indeterminant(exc):
                     raise
