@@ -252,6 +252,26 @@ class _EstimateReader:
         return value
 
 
+def removal_update_params(graph: gtsam.NonlinearFactorGraph,
+                          removals: list[int]) -> gtsam.ISAM2UpdateParams:
+    """``ISAM2UpdateParams`` that remove ``removals`` and order only ``graph``'s keys last.
+
+    By default iSAM2 constrains the keys of the new *and of the removed* factors to the end of
+    the ordering. The factors a gate removes can lie anywhere on the trajectory (a demoted
+    landmark seen 200 times across passes); forced last together, their poses make one dense
+    root clique of hundreds of poses (measured, warehouse 4000 frames: a removal-only batch
+    step allocated more than 20 GB and was killed). Here only the new factors' keys go last
+    (none for a removal-only update: plain COLAMD).
+    """
+    params = gtsam.ISAM2UpdateParams()
+    params.removeFactorIndices = [int(i) for i in removals]
+    groups = gtsam.KeyGroupMap()
+    for key in graph.keyVector():
+        groups.insert2(key, 1)
+    params.constrainedKeys = groups
+    return params
+
+
 class IsamRunner:
     """Runs iSAM2 frame by frame over the increments of a :class:`GraphBuilder`.
 
@@ -553,9 +573,13 @@ class IsamRunner:
             self.builder.records[record_index].graph_index = int(slot)
 
     def _update(self, graph, values, records, removals, new_landmarks):
+        if removals:
+            update = (graph, values, removal_update_params(graph, removals))
+        else:
+            update = (graph, values, removals)
         try:
             with self.builder.batch.frozen(self._linearization_point):
-                result = self.isam.update(graph, values, removals)
+                result = self.isam.update(*update)
         except RuntimeError as exc:
             if not is_indeterminant(exc):
                 raise

@@ -210,3 +210,67 @@ def test_numpy_graph_error_equals_gtsams(kernel, anchor_lines, noise_free):
         reference = float(graph.error(values))
     assert reference > 0
     assert runner._graph_error_function()(values) == pytest.approx(reference, rel=1e-12)
+
+
+def test_removal_params_order_only_new_factors_last_and_remove_the_same_factors():
+    # removal_update_params constrains exactly the new factors' keys (not the removed
+    # factors' poses, which iSAM2 would force last together: on the 4000-frame warehouse log
+    # one such removal allocated > 20 GB). On a chain of 300 poses and a point ranged from
+    # one pose in ten, removing the 30 range factors with it or with GTSAM's default gives
+    # the same factors, tree size within 10 % and the same estimate.
+    from linebackend.isam import removal_update_params
+
+    def build():
+        params = gtsam.ISAM2Params()
+        params.relinearizeSkip = 1
+        isam = gtsam.ISAM2(params)
+        odometry = gtsam.noiseModel.Isotropic.Sigma(6, 0.1)
+        ranged = gtsam.noiseModel.Isotropic.Sigma(1, 0.1)
+        point_key, point = gtsam.symbol("s", 0), gtsam.Point3(150.0, 5.0, 0.0)
+        slots = []
+        for i in range(300):
+            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            key = gtsam.symbol("x", i)
+            pose = gtsam.Pose3(gtsam.Rot3(), gtsam.Point3(float(i), 0.0, 0.0))
+            values.insert(key, pose)
+            if i == 0:
+                graph.add(gtsam.PriorFactorPose3(key, pose, odometry))
+                graph.add(gtsam.PriorFactorPoint3(point_key, point,
+                                                  gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+                values.insert(point_key, point)
+            else:
+                graph.add(gtsam.BetweenFactorPose3(gtsam.symbol("x", i - 1), key, gtsam.Pose3(
+                    gtsam.Rot3(), gtsam.Point3(1.0, 0.0, 0.0)), odometry))
+            spread = i % 10 == 0
+            if spread:
+                graph.add(gtsam.RangeFactor3D(key, point_key,
+                                              float(np.linalg.norm(point - pose.translation())),
+                                              ranged))
+            indices = list(isam.update(graph, values).getNewFactorsIndices())
+            if spread:
+                slots.append(indices[-1])
+        return isam, slots
+
+    isam, slots = build()
+    before = isam.treeNnz()
+    isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), slots)  # GTSAM's default
+    default_nnz = isam.treeNnz()
+    ours, slots = build()
+    ours.update(gtsam.NonlinearFactorGraph(), gtsam.Values(),
+                removal_update_params(gtsam.NonlinearFactorGraph(), slots))
+    assert ours.treeNnz() <= 1.1 * default_nnz and before > 0
+    assert ours.getFactorsUnsafe().nrFactors() == isam.getFactorsUnsafe().nrFactors()
+    a, b = isam.calculateEstimate(), ours.calculateEstimate()
+    for i in range(300):
+        key = gtsam.symbol("x", i)
+        assert a.atPose3(key).equals(b.atPose3(key), 1e-6)
+
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.BetweenFactorPose3(gtsam.symbol("x", 7), gtsam.symbol("x", 8), gtsam.Pose3(),
+                                       gtsam.noiseModel.Isotropic.Sigma(6, 1.0)))
+    params = removal_update_params(graph, [3, 5])
+    assert list(params.removeFactorIndices) == [3, 5]
+    groups = params.constrainedKeys
+    assert groups.size() == 2
+    assert groups.at(gtsam.symbol("x", 7)) == 1 and groups.at(gtsam.symbol("x", 8)) == 1
+    assert removal_update_params(gtsam.NonlinearFactorGraph(), [1]).constrainedKeys.empty()
