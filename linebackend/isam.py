@@ -261,7 +261,10 @@ def removal_update_params(graph: gtsam.NonlinearFactorGraph,
     landmark seen 200 times across passes); forced last together, their poses make one dense
     root clique of hundreds of poses (measured, warehouse 4000 frames: a removal-only batch
     step allocated more than 20 GB and was killed). Here only the new factors' keys go last
-    (none for a removal-only update: plain COLAMD).
+    (none for a removal-only update: plain COLAMD). Used for the removal-only updates that
+    apply a gate's demotions (:meth:`IsamRunner._flush_removals`); the frame updates keep
+    GTSAM's default (with it on them too, the growing 1000-frame log's online estimate took
+    another path and its final convergence 6.5 → 31 s; 360 and 500 frames: the same maps).
     """
     params = gtsam.ISAM2UpdateParams()
     params.removeFactorIndices = [int(i) for i in removals]
@@ -572,11 +575,11 @@ class IsamRunner:
         for record_index, slot in zip(records, indices, strict=True):
             self.builder.records[record_index].graph_index = int(slot)
 
-    def _update(self, graph, values, records, removals, new_landmarks):
-        if removals:
-            update = (graph, values, removal_update_params(graph, removals))
-        else:
-            update = (graph, values, removals)
+    def _update(self, graph, values, records, removals, new_landmarks, free_removed=False):
+        # free_removed: the removed factors' keys are not forced to the end of the ordering
+        # (removal_update_params; the removal-only updates after a demotion)
+        update = (graph, values, removal_update_params(graph, removals) if free_removed and
+                  removals else removals)
         try:
             with self.builder.batch.frozen(self._linearization_point):
                 result = self.isam.update(*update)
@@ -795,7 +798,8 @@ class IsamRunner:
         removals, self._pending_removals = self._pending_removals, []
         if not removals:
             return
-        self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], removals, [])
+        self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], removals, [],
+                     free_removed=True)
         self._estimate_changed()
 
     # -- summaries ------------------------------------------------------------------
