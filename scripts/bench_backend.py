@@ -103,10 +103,10 @@ def main() -> None:
     line_reeliminated = []
     line_recalculated = []
 
-    def recording(graph, values, records, removals, new_landmarks):
+    def recording(graph, values, records, removals, new_landmarks, **options):
         removed = [slot_to_record[s] for s in removals if s in slot_to_record]
         before = gtsam.Values(runner.estimate) if args.floor else None
-        result = original_update(graph, values, records, removals, new_landmarks)
+        result = original_update(graph, values, records, removals, new_landmarks, **options)
         if result is not None:
             line_reeliminated.append(result.getVariablesReeliminated())
             line_recalculated.append(result.getFactorsRecalculated())
