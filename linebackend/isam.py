@@ -578,8 +578,10 @@ class IsamRunner:
     def _update(self, graph, values, records, removals, new_landmarks, free_removed=False):
         # free_removed: the removed factors' keys are not forced to the end of the ordering
         # (removal_update_params; the removal-only updates after a demotion)
-        update = (graph, values, removal_update_params(graph, removals) if free_removed and
-                  removals else removals)
+        if free_removed and removals:
+            update = (graph, values, removal_update_params(graph, removals))
+        else:
+            update = (graph, values, removals)
         try:
             with self.builder.batch.frozen(self._linearization_point):
                 result = self.isam.update(*update)

@@ -171,8 +171,6 @@ def levenberg_marquardt(
     while result.iterations < params.max_iterations:
         with frozen(values):
             linear = graph.linearize(values)
-        if ordering is None:  # the graph's structure is fixed: one COLAMD ordering for all solves
-            ordering = gtsam.Ordering.ColamdGaussianFactorGraph(linear)
         zero = values.zeroVectors()
         # Per variable: sqrt(D), and the constant parts of its damping factor.
         damping = [(key, np.sqrt(d), np.zeros(d.shape[0]), units[d.shape[0]])
@@ -185,6 +183,8 @@ def levenberg_marquardt(
             for key, root_d, zeros, unit in damping:
                 damped.add(gtsam.JacobianFactor(key, np.diag(root_lambda * root_d), zeros, unit))
             result.solves += 1
+            if ordering is None:  # the structure is fixed: one COLAMD ordering for every solve
+                ordering = gtsam.Ordering.ColamdGaussianFactorGraph(damped)
             try:
                 delta = damped.optimize(ordering)
             except RuntimeError as exc:
