@@ -177,24 +177,21 @@ def run_batch(
     initial_error = None
     for round_index in range(config.outlier_rounds + 1):
         graph = active_graph(builder)
-        others = builder.other_factors_graph()  # the graph's error: these + the line factors
         values = values_subset(estimate, graph.keyVector())
+        priors = gtsam.NonlinearFactorGraph()
         if config.fix_poses:
             noise = gtsam.noiseModel.Isotropic.Sigma(POSE_DOF, config.fixed_pose_sigma)
             for f in builder.frames:
                 key = pose_key(f)
                 if values.exists(key):
-                    prior = gtsam.PriorFactorPose3(key, initial.atPose3(key), noise)
-                    graph.add(prior)
-                    others.add(prior)
+                    priors.add(gtsam.PriorFactorPose3(key, initial.atPose3(key), noise))
+            graph.push_back(priors)
         if initial_error is None:
             initial_error = float(graph.error(values))
             costs.append(initial_error)
         estimate, its = _optimise(
             graph, values, config, costs, on_iteration, builder.batch.frozen, builder.frames,
-            builder.landmarks(),
-            error_of=lambda at, others=others: float(others.error(at))
-            + builder.line_factors_cost(at))
+            builder.landmarks(), error_of=builder.graph_error_function(priors))
         iterations += its
         if round_index == config.outlier_rounds:
             break

@@ -1092,6 +1092,16 @@ class GraphBuilder:
             loss = 0.5 * r * r
         return float(np.sum(loss))
 
+    def graph_error_function(self, extra: gtsam.NonlinearFactorGraph | None = None):
+        """Return ``values -> graph.error(values)`` of the active factors (and ``extra``).
+
+        The line factors by :meth:`line_factors_cost` (one numpy pass), the others by GTSAM.
+        """
+        others = self.other_factors_graph()
+        if extra is not None:
+            others.push_back(extra)
+        return lambda values: float(others.error(values)) + self.line_factors_cost(values)
+
     def other_factors_graph(self) -> gtsam.NonlinearFactorGraph:
         """Return the active factors that are not line factors (odometry, priors, ...)."""
         graph = gtsam.NonlinearFactorGraph()

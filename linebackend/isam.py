@@ -537,9 +537,7 @@ class IsamRunner:
 
     def _graph_error_function(self):
         """``graph.error`` of the active graph: the line factors in numpy, the rest by GTSAM."""
-        builder = self.builder
-        others = builder.other_factors_graph()
-        return lambda values: float(others.error(values)) + builder.line_factors_cost(values)
+        return self.builder.graph_error_function()
 
     def _bound_line_steps(self, delta: gtsam.VectorValues) -> gtsam.VectorValues:
         """Shorten each landmark's step to at most ``final_max_line_step`` (rad, |(θ, φ)|)."""
