@@ -209,46 +209,42 @@ class _EstimateReader:
     """Read access to an ISAM2's current estimate one variable at a time.
 
     ``ISAM2.calculateEstimate()`` makes every variable (measured: 26 ms per frame at 1440
-    frames, growing with the log), and the wrapper's ``calculateEstimatePose3(key)`` costs about
-    10 ns per variable *per call* (measured: 7, 34, 159 µs at 1k, 4k, 16k poses). A frame step
-    reads a few dozen variables: here the linearisation point (a reference, no copy) and one
-    copy of iSAM2's delta (about 0.2 µs per variable, once per step), each value retracted on
-    demand (iSAM2's estimate is ``theta.retract(delta)`` per variable). The methods are those
-    of ``gtsam.Values`` the builder and the gate use; a reader is valid until the next update.
+    frames, growing with the log), and a copy of iSAM2's delta (``getDelta()``) costs about
+    0.05 µs per variable (measured on a pose chain: 49, 236, 1905 µs at 1k, 4k, 16k poses;
+    profiled, the copy was 4.4 % of a 1000-frame ``refine``). A frame step reads a few dozen
+    variables: each by ``calculateEstimate<T>(key)`` (1.3, 1.6, 2.3 µs at 1k, 4k, 16k poses;
+    the first read after an update back-substitutes the delta, as ``getDelta`` would), kept
+    for the next read. The values are those of ``calculateEstimate()`` bit for bit (the same
+    ``theta.retract(delta)`` per variable). The methods are those of ``gtsam.Values`` the
+    builder and the gate use; a reader is valid until the next update.
     """
 
-    __slots__ = ("_isam", "_cache", "_theta", "_delta")
+    __slots__ = ("_isam", "_cache", "_theta")
 
     def __init__(self, isam: gtsam.ISAM2) -> None:
         self._isam = isam
         self._cache: dict[int, object] = {}
         self._theta = isam.getLinearizationPoint()
-        self._delta: gtsam.VectorValues | None = None
 
     def exists(self, key: int) -> bool:
         return self._theta.exists(key)
 
-    def _step(self, key: int) -> np.ndarray:
-        if self._delta is None:
-            self._delta = self._isam.getDelta()
-        return self._delta.at(key)
-
     def atPose3(self, key: int) -> gtsam.Pose3:  # noqa: N802 - the gtsam.Values name
         value = self._cache.get(key)
         if value is None:
-            value = self._cache[key] = self._theta.atPose3(key).retract(self._step(key))
+            value = self._cache[key] = self._isam.calculateEstimatePose3(key)
         return value
 
     def atRot3(self, key: int) -> gtsam.Rot3:  # noqa: N802
         value = self._cache.get(key)
         if value is None:
-            value = self._cache[key] = self._theta.atRot3(key).retract(self._step(key))
+            value = self._cache[key] = self._isam.calculateEstimateRot3(key)
         return value
 
     def atRot2(self, key: int) -> gtsam.Rot2:  # noqa: N802
         value = self._cache.get(key)
         if value is None:
-            value = self._cache[key] = self._theta.atRot2(key).retract(self._step(key))
+            value = self._cache[key] = self._isam.calculateEstimateRot2(key)
         return value
 
 
