@@ -75,6 +75,8 @@ class BatchResult:
     outliers_removed: int = 0
     readmitted: int = 0
     landmarks_demoted: int = 0
+    #: landmarks seated on another line after the first round (GraphBuilder.reseat_landmarks)
+    landmarks_reseated: int = 0
     pose_covariances: dict[int, np.ndarray] = field(default_factory=dict)
     line_covariances: dict[int, np.ndarray] = field(default_factory=dict)
     seconds: float = 0.0
@@ -173,7 +175,7 @@ def run_batch(
     costs: list[float] = []
     estimate = initial
     iterations = 0
-    removed = readmitted = demoted = 0
+    removed = readmitted = demoted = reseated = 0
     initial_error = None
     for round_index in range(config.outlier_rounds + 1):
         graph = active_graph(builder)
@@ -198,9 +200,19 @@ def run_batch(
         r, a, d = _gate(builder, estimate, config)
         removed, readmitted, demoted = removed + r, readmitted + a, demoted + d
         added = 0
+        if round_index == 0:  # landmarks on wrong associations (GraphBuilder.reseat_landmarks)
+            moved = builder.reseat_landmarks(estimate)
+            if moved:
+                estimate = gtsam.Values(estimate)
+                for line_id, (d, m) in moved.items():
+                    U, W = builder.line_values(line_id, d, m)  # noqa: N806
+                    estimate.update(line_u_key(line_id), U)
+                    estimate.update(line_w_key(line_id), W)
+            added = len(moved)
+            reseated += added
         if round_index == 0 and after_first_round is not None:
             new_values = after_first_round(estimate)
-            added = new_values.size()
+            added += new_values.size()
             if added:
                 estimate = gtsam.Values(estimate)
                 estimate.insert(new_values)
@@ -215,6 +227,7 @@ def run_batch(
         outliers_removed=removed,
         readmitted=readmitted,
         landmarks_demoted=demoted,
+        landmarks_reseated=reseated,
     )
     if config.covariances:
         t0 = time.perf_counter()

@@ -246,6 +246,15 @@ class GraphConfig:
     #: Not for σ = 0 logs (factors at the σ floor): there the stiff final LM converged slower
     #: anchored (noise-free corridor, 4 of 5 seeds worse, one 4.3 m instead of 8 mm ATE).
     anchor_lines: bool = True
+    #: After the first converged gate, a landmark is seated again on the best two-view
+    #: hypothesis of all its observations at the converged poses when that hypothesis is
+    #: supported by at least this many more frames than the landmark's active observations
+    #: (:meth:`GraphBuilder.reseat_landmarks`; ``None``: off). Measured over the full
+    #: regression suite (100 runs, 15 896 mapped lines): with a margin of 1 / 2 / 3 frames,
+    #: 148 / 27 / 10 lines would move, of them 63 / 24 / 10 more than 5° off the truth and
+    #: 52 / 3 / 0 within 2°; the 2-frame margin took three "good" lines 76–88° off (seated
+    #: on wrong associations, their correct views removed by the gate) to their true line.
+    reseat_margin_frames: int | None = 2
 
 
 @dataclass(eq=False)
@@ -1247,6 +1256,73 @@ class GraphBuilder:
                 removed.append(index)
         self.tracks.demote(self.tracks[line_id], frame, reason)
         return removed
+
+    def reseat_landmarks(self, estimate: gtsam.Values) -> dict[int, tuple[np.ndarray,
+                                                                         np.ndarray]]:
+        """Seat landmarks on their best-supported line at converged poses; the new lines.
+
+        A landmark seated on wrong associations (its correct views then removed by the gate as
+        outliers of the wrong line) keeps them: the gate judges views by the line they are
+        supposed to check. Here, for each landmark with excluded observations in at least
+        :attr:`GraphConfig.reseat_margin_frames` frames it has no active one in, the best
+        two-view hypothesis over *all* its observations at ``estimate``
+        (:func:`~linebackend.triangulation.consensus_inliers`) is refined on its inliers; when
+        that line fits at least that many more frames than the active observations do (and
+        is not degenerate: an uncertain line is kept, and the map flags it weak), the landmark
+        takes it: the observations that fit it become active (queued readmissions, applied here),
+        the others are removed like outliers. Returns ``{line_id: (d, m)}`` of the landmarks
+        that moved (world lines); the caller sets their values in its estimate
+        (:meth:`line_values`).
+        """
+        margin = self.config.reseat_margin_frames
+        if margin is None:
+            return {}
+        gates = self._triangulation
+        moved: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for line_id in self.tracks.landmarks():
+            track = self.tracks[line_id]
+            if not track.excluded or not estimate.exists(line_u_key(line_id)):
+                continue
+            frames = np.asarray(track.frames, dtype=np.int64)
+            states = track.states
+            active_frames = {int(frames[k]) for k, s in enumerate(states)
+                             if s is ObservationState.ACTIVE}
+            if len({int(frames[k]) for k in track.excluded} - active_frames) < margin:
+                continue
+            n = len(track)
+            R, t, segments = self.views(track, range(n), estimate)  # noqa: N806
+            inliers = consensus_inliers(self.K, R, t, segments, gates, frames)
+            if inliers is None or len(set(frames[inliers].tolist())) < len(active_frames) + margin:
+                continue
+            keep = np.flatnonzero(inliers)
+            _, first = np.unique(frames[keep], return_index=True)  # one view per frame
+            keep = keep[np.sort(first)]
+            if len(keep) > self.config.max_triangulation_views:
+                keep = keep[np.unique(np.linspace(
+                    0, len(keep) - 1, self.config.max_triangulation_views).round().astype(int))]
+            result = triangulate_line(self.K, R[keep], t[keep], segments[keep], gates,
+                                      information_views=(R, t, segments), precheck=False)
+            # an uncertain line is still the one its views support (the map flags it weak)
+            if not (result.ok or result.status is TriangulationStatus.UNCERTAIN):
+                continue
+            d, m = result.direction, result.moment
+            errors = np.abs(reprojection_errors_px(self.K, R, t, segments, d, m)).max(axis=1)
+            fits = errors <= gates.max_reprojection_px
+            if len(set(frames[fits].tolist())) < len(active_frames) + margin:
+                continue
+            for index in self._line_records.get(line_id, []):
+                record = self.records[index]
+                if (record.active and record.kind is FactorKind.LINE
+                        and not fits[record.observation]):
+                    self.remove_observation(index)
+            for obs in np.flatnonzero(fits):
+                if states[int(obs)] in EXCLUDED_STATES:
+                    self.queue_readmission(line_id, int(obs))
+            self.initial_lines[line_id] = (d, m)
+            moved[line_id] = (d, m)
+        if moved:
+            self.apply_readmissions()
+        return moved
 
     # -- the end: every track somewhere ----------------------------------------------------------
 

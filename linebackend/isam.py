@@ -294,6 +294,8 @@ class IsamRunner:
         self.updates: list[UpdateStats] = []
         self.outliers_removed = 0
         self.readmitted = 0
+        #: landmarks seated on another line at the converged poses (GraphBuilder.reseat_landmarks)
+        self.reseated = 0
         #: landmarks sent back to pending (lost support, indeterminant systems)
         self.landmarks_demoted = 0
         self.recoveries = 0
@@ -423,9 +425,11 @@ class IsamRunner:
                 self._gate(None, readmit=True, threshold=self.config.outlier_chi2)
                 self._readmit_queued()
                 self._pending_removals = []
-            # Last triangulation attempts at the converged poses; the next round converges and
-            # gates the new lines with the rest.
-            added = round_index == 0 and self._initialise_remaining()
+            # Landmarks seated on wrong associations move to their best-supported line, and
+            # the last triangulation attempts at the converged poses; the next round
+            # converges and gates them with the rest.
+            added = round_index == 0 and self._reseat_landmarks()
+            added = (round_index == 0 and self._initialise_remaining()) or added
             if not added and self.outliers_removed == removed and self.readmitted == readmitted:
                 break
 
@@ -453,6 +457,16 @@ class IsamRunner:
             return False
         self.estimate.insert(increment.values)
         return True
+
+    def _reseat_landmarks(self) -> bool:
+        """:meth:`GraphBuilder.reseat_landmarks` at the estimate; whether a landmark moved."""
+        moved = self.builder.reseat_landmarks(self.estimate)
+        for line_id, (d, m) in moved.items():
+            U, W = self.builder.line_values(line_id, d, m)  # noqa: N806
+            self.estimate.update(line_u_key(line_id), U)
+            self.estimate.update(line_w_key(line_id), W)
+        self.reseated += len(moved)
+        return bool(moved)
 
     def _readmit_queued(self) -> None:
         """Turn the queued readmissions into active factor records (picked up by a rebuild)."""

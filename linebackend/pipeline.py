@@ -116,6 +116,8 @@ class RefineStats:
     lines_in_map: int = 0
     line_only_lines: int = 0
     weak_lines: int = 0
+    #: landmarks seated on another line at the converged poses (GraphBuilder.reseat_landmarks)
+    landmarks_reseated: int = 0
     #: segments sharing a track id with another of the same frame (all candidates; the best
     #: fit is kept), and segments skipped for lying far outside the image
     duplicate_segments: int = 0
@@ -440,7 +442,7 @@ def refine_frames(
     warnings_list: list[str] = []
     lm_iterations = 0
     iteration_maps: list[LineMap] = []
-    outliers = readmitted = dropped = 0
+    outliers = readmitted = dropped = reseated = 0
     pose_cov: dict[int, np.ndarray] = {}
     line_cov: dict[int, np.ndarray] = {}
 
@@ -463,6 +465,7 @@ def refine_frames(
             runner.readmitted,
             runner.landmarks_demoted,
         )
+        reseated = runner.reseated
         warnings_list.extend(runner.warnings)
         stage["isam2_s"] = time.perf_counter() - t0
         stage.update({f"isam2_{k}": v for k, v in runner.stage_seconds().items()})
@@ -498,6 +501,7 @@ def refine_frames(
         outliers += result.outliers_removed
         readmitted += result.readmitted
         dropped += result.landmarks_demoted
+        reseated += result.landmarks_reseated
         pose_cov, line_cov = result.pose_covariances, result.line_covariances
         stage["batch_s"] = result.seconds - result.marginals_seconds
         if config.covariances:
@@ -535,6 +539,7 @@ def refine_frames(
         outliers_removed=outliers,
         readmitted=readmitted,
         landmarks_demoted=dropped,
+        landmarks_reseated=reseated,
         rejected_at_initialisation=sum(
             1 for t in tracks for s in t.states if s is ObservationState.REJECTED
         ),
