@@ -250,10 +250,11 @@ class GraphConfig:
     #: hypothesis of all its observations at the converged poses when that hypothesis is
     #: supported by at least this many more frames than the landmark's active observations
     #: (:meth:`GraphBuilder.reseat_landmarks`; ``None``: off). Measured over the full
-    #: regression suite (100 runs, 15 896 mapped lines): with a margin of 1 / 2 / 3 frames,
-    #: 148 / 27 / 10 lines would move, of them 63 / 24 / 10 more than 5° off the truth and
-    #: 52 / 3 / 0 within 2°; the 2-frame margin took three "good" lines 76–88° off (seated
-    #: on wrong associations, their correct views removed by the gate) to their true line.
+    #: regression suite (100 runs, 15 896 mapped lines; a first look with a 3 px consensus: a
+    #: margin of 1 / 2 / 3 frames would move 148 / 27 / 10 lines, of them 63 / 24 / 10 more
+    #: than 5° off the truth and 52 / 3 / 0 within 2°). With 2 and the gate's 5 px: 42 moved,
+    #: "good" lines more than 5° off 34 → 30 (two of them 75° and 83° off, seated on wrong
+    #: associations with their correct views removed by the gate), docs/backend.md.
     reseat_margin_frames: int | None = 2
 
 
