@@ -113,11 +113,43 @@ def _check_calibration(calibration: gtsam.Cal3_S2) -> tuple[float, float, float,
 
 
 def _check_pixel(point_px: Sequence[float], what: str) -> tuple[float, float]:
-    arr = np.asarray(point_px, dtype=float).reshape(-1)
+    if (type(point_px) in (tuple, list) and len(point_px) == 2) or (
+            type(point_px) is np.ndarray and point_px.shape == (2,)):
+        # the common case without numpy calls (a factor is made per observation)
+        try:
+            x, y = float(point_px[0]), float(point_px[1])
+        except (TypeError, ValueError):
+            x = y = math.nan
+        if math.isfinite(x) and math.isfinite(y):
+            return x, y
+    try:
+        arr = np.asarray(point_px, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        arr = np.full(1, np.nan)
     if arr.shape != (2,) or not np.all(np.isfinite(arr)):
         raise ValueError(f"line reprojection factor: {what} must be 2 finite pixels, "
                          f"got {point_px}")
     return float(arr[0]), float(arr[1])
+
+
+#: The anchor of a line without one (the world origin).
+_ORIGIN = (0.0, 0.0, 0.0)
+
+
+def _check_anchor(anchor_world: Sequence[float]) -> tuple[float, float, float]:
+    if (type(anchor_world) is np.ndarray and anchor_world.shape == (3,)
+            and anchor_world.dtype == np.float64):
+        x, y, z = anchor_world.tolist()
+        if math.isfinite(x) and math.isfinite(y) and math.isfinite(z):
+            return x, y, z
+    try:
+        arr = np.asarray(anchor_world, dtype=float)
+    except (TypeError, ValueError):
+        arr = np.full(1, np.nan)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"line reprojection factor: anchor_world must be 3 finite numbers, "
+                         f"got {anchor_world}")
+    return float(arr[0]), float(arr[1]), float(arr[2])
 
 
 class _GrowingArray:
@@ -201,6 +233,14 @@ def measurement_constants(measurements: np.ndarray) -> np.ndarray:
     constants[6] = fy * fy
     constants[7] = fx * fx
     return constants
+
+
+def _measurement_constants_of_one(fx: float, fy: float, cx: float, cy: float,
+                                  start: tuple[float, float],
+                                  end: tuple[float, float]) -> tuple[float, ...]:
+    """:func:`measurement_constants` of one factor in Python floats (the same bits)."""
+    return (fy * (start[0] - cx), fy * (end[0] - cx), fx * (start[1] - cy), fx * (end[1] - cy),
+            fx * fy, fx * fy, fy * fy, fx * fx)
 
 
 def line_reprojection_errors(
@@ -356,6 +396,7 @@ class LineReprojectionBatch:
         self._w_obj: list[gtsam.Rot2 | None] = []
         self._line_columns = _GrowingColumns(LINE_ROWS)
         self._line_anchor = _GrowingColumns(3, fill=0.0)  # anchor_world per line slot
+        self._line_anchor_tuples: list[tuple[float, float, float]] = []  # the same, compared
         self._anchored = False  # any non-zero anchor (else the kernel skips the shift)
         # Factors.
         self._f_pose = _GrowingArray((), dtype=np.int64)
@@ -417,10 +458,7 @@ class LineReprojectionBatch:
     ) -> gtsam.CustomFactor:
         """Make a line reprojection factor on (pose, U, W); see :func:`line_reprojection_factor`."""
         fx, fy, cx, cy = _check_calibration(calibration)
-        anchor = np.zeros(3) if anchor_world is None else np.asarray(anchor_world, dtype=float)
-        if anchor.shape != (3,) or not np.all(np.isfinite(anchor)):
-            raise ValueError(f"line reprojection factor: anchor_world must be 3 finite numbers, "
-                             f"got {anchor_world}")
+        anchor = _ORIGIN if anchor_world is None else _check_anchor(anchor_world)
         start = _check_pixel(start_px, "start_px")
         end = _check_pixel(end_px, "end_px")
         if noise_model.dim() != RESIDUAL_DIM:
@@ -445,18 +483,18 @@ class LineReprojectionBatch:
             self._line_verified.append(0)
             self._line_columns.append(np.nan)
             self._line_anchor.append(anchor)
-            self._anchored = self._anchored or bool(np.any(anchor != 0.0))
-        elif not np.array_equal(self._line_anchor.view[:, line_slot], anchor):
+            self._line_anchor_tuples.append(anchor)
+            self._anchored = self._anchored or anchor != _ORIGIN
+        elif self._line_anchor_tuples[line_slot] != anchor:
             raise ValueError(
                 f"line reprojection factor: the line ({u_key}, {w_key}) has the anchor "
                 f"{self._line_anchor.view[:, line_slot].tolist()} in this batch, got "
-                f"{anchor.tolist()}")
+                f"{list(anchor)}")
         index = self._f_pose.append(pose_slot)
         self._f_line.append(line_slot)
         self._f_pose_list.append(pose_slot)
         self._f_line_list.append(line_slot)
-        self._f_constants.append(measurement_constants(
-            np.array((fx, fy, cx, cy, *start, *end))[:, None])[:, 0])
+        self._f_constants.append(_measurement_constants_of_one(fx, fy, cx, cy, start, end))
         self._f_active.append(True)
         self._level.append(_STALE)
         self._fresh_flag.append(1)

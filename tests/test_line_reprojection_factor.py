@@ -445,6 +445,11 @@ def test_nan_values_give_no_nan():
     ({"calibration": gtsam.Cal3_S2(-400, 380, 0, 320, 240)}, "focal"),
     ({"start_px": [np.nan, 1.0]}, "start_px"),
     ({"end_px": [1.0, 2.0, 3.0]}, "end_px"),
+    ({"end_px": (1.0, np.inf)}, "end_px"),
+    ({"end_px": np.array([1.0, np.nan])}, "end_px"),
+    ({"end_px": ["a", 2.0]}, "end_px"),
+    ({"anchor_world": np.array([0.0, np.nan, 1.0])}, "anchor_world"),
+    ({"anchor_world": [1.0, 2.0]}, "anchor_world"),
     ({"noise_model": gtsam.noiseModel.Isotropic.Sigma(3, 1.0)}, "2-D"),
     ({"w_key": POSE_KEY}, "differ"),
 ])
@@ -557,3 +562,30 @@ def test_degeneracy_settings_are_read_only():
         batch.degenerate_residual_px = 1.0
     with pytest.raises(AttributeError):
         batch.degeneracy_tol = 1.0
+
+
+def test_one_factors_kernel_constants_are_those_of_the_vectorised_formula():
+    """The per-factor constants (Python floats, the path of ``factor()``) are bit for bit those
+    of :func:`measurement_constants` (the formula of the kernel's docstring), and every accepted
+    spelling of a pixel or an anchor gives the same factor."""
+    from linebackend.factors.line_reprojection import (
+        _check_anchor,
+        _check_pixel,
+        _measurement_constants_of_one,
+        measurement_constants,
+    )
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        fx, fy = rng.uniform(100, 2000, 2)
+        cx, cy, us, vs, ue, ve = rng.uniform(-1e4, 1e4, 6)
+        vectorised = measurement_constants(np.array([[fx, fy, cx, cy, us, vs, ue, ve]]).T)[:, 0]
+        one = np.array(_measurement_constants_of_one(fx, fy, cx, cy, (us, vs), (ue, ve)))
+        np.testing.assert_array_equal(one, vectorised)
+    for spelling in ([3.5, -2.0], (3.5, -2.0), np.array([3.5, -2.0]), np.array([[3.5], [-2.0]]),
+                     [[3.5, -2.0]],
+                     np.array([3.5, -2.0], dtype=np.float32), (np.float64(3.5), -2)):
+        assert _check_pixel(spelling, "start_px") == (3.5, -2.0)
+    for spelling in ([1.0, 2.5, -3.0], np.array([1.0, 2.5, -3.0]),
+                     np.array([1.0, 2.5, -3.0], dtype=np.float32), np.array([[1.0, 2.5, -3.0]])[0]):
+        assert _check_anchor(spelling) == (1.0, 2.5, -3.0)
