@@ -204,8 +204,8 @@ def run_batch(
             moved = builder.reseat_landmarks(estimate)
             if moved:
                 estimate = gtsam.Values(estimate)
-                for line_id, (d, m) in moved.items():
-                    U, W = builder.line_values(line_id, d, m)  # noqa: N806
+                for line_id, (direction, moment) in moved.items():
+                    U, W = builder.line_values(line_id, direction, moment)  # noqa: N806
                     estimate.update(line_u_key(line_id), U)
                     estimate.update(line_w_key(line_id), W)
             added = len(moved)
