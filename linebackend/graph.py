@@ -1273,7 +1273,9 @@ class GraphBuilder:
         takes it: the observations that fit it become active (queued readmissions, applied here),
         the others are removed like outliers. Returns ``{line_id: (d, m)}`` of the landmarks
         that moved (world lines); the caller sets their values in its estimate
-        (:meth:`line_values`).
+        (:meth:`line_values`). The landmark keeps its anchor (its factors and values stay
+        consistent) and its line priors, when configured (``line_prior_sigma``,
+        ``line_regulariser_sigma``; off by default), their old mean.
         """
         margin = self.config.reseat_margin_frames
         if margin is None:
