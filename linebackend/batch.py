@@ -200,21 +200,18 @@ def run_batch(
         r, a, d = _gate(builder, estimate, config)
         removed, readmitted, demoted = removed + r, readmitted + a, demoted + d
         added = 0
-        if round_index == 0:  # landmarks on wrong associations (GraphBuilder.reseat_landmarks)
+        if round_index == 0:
+            # landmarks seated on wrong associations (GraphBuilder.reseat_landmarks), then the
+            # new landmarks of after_first_round
             moved = builder.reseat_landmarks(estimate)
-            if moved:
-                estimate = gtsam.Values(estimate)
-                for line_id, (direction, moment) in moved.items():
-                    U, W = builder.line_values(line_id, direction, moment)  # noqa: N806
-                    estimate.update(line_u_key(line_id), U)
-                    estimate.update(line_w_key(line_id), W)
-            added = len(moved)
-            reseated += added
-        if round_index == 0 and after_first_round is not None:
-            new_values = after_first_round(estimate)
-            added += new_values.size()
+            new_values = (after_first_round(estimate) if after_first_round is not None
+                          else gtsam.Values())
+            reseated += len(moved)
+            added = len(moved) + new_values.size()
             if added:
                 estimate = gtsam.Values(estimate)
+                for line_id, (direction, moment) in moved.items():
+                    builder.update_line(estimate, line_id, direction, moment)
                 estimate.insert(new_values)
         if r == 0 and a == 0 and added == 0:
             break

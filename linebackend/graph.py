@@ -767,6 +767,13 @@ class GraphBuilder:
         values.insert(line_w_key(line_id), W)
         return U, W
 
+    def update_line(self, values: gtsam.Values, line_id: int, d: np.ndarray,
+                    m: np.ndarray) -> None:
+        """Set the landmark's values in ``values`` to the world line (d, m)."""
+        U, W = self.line_values(line_id, d, m)  # noqa: N806
+        values.update(line_u_key(line_id), U)
+        values.update(line_w_key(line_id), W)
+
     def _ready(self, track: Track, estimate, current) -> bool:
         """Whether a pending track should be tried now: its information has grown enough.
 
@@ -1273,7 +1280,7 @@ class GraphBuilder:
         takes it: the observations that fit it become active (queued readmissions, applied here),
         the others are removed like outliers. Returns ``{line_id: (d, m)}`` of the landmarks
         that moved (world lines); the caller sets their values in its estimate
-        (:meth:`line_values`). The landmark keeps its anchor (its factors and values stay
+        (:meth:`update_line`). The landmark keeps its anchor (its factors and values stay
         consistent) and its line priors, when configured (``line_prior_sigma``,
         ``line_regulariser_sigma``; off by default), their old mean.
         """

@@ -462,9 +462,7 @@ class IsamRunner:
         """:meth:`GraphBuilder.reseat_landmarks` at the estimate; whether a landmark moved."""
         moved = self.builder.reseat_landmarks(self.estimate)
         for line_id, (direction, moment) in moved.items():
-            U, W = self.builder.line_values(line_id, direction, moment)  # noqa: N806
-            self.estimate.update(line_u_key(line_id), U)
-            self.estimate.update(line_w_key(line_id), W)
+            self.builder.update_line(self.estimate, line_id, direction, moment)
         if moved:  # factors left the graph: the ISAM2 no longer holds the active graph
             self._isam_at_estimate = False
         self.reseated += len(moved)
