@@ -25,7 +25,7 @@ import numpy as np
 
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key, values_subset
 from linebackend.geometry import world_tangent_D_anchored_tangent
-from linebackend.graph import CHI2_2DOF, POSE_DOF, GraphBuilder
+from linebackend.graph import CHI2_2DOF, POSE_DOF, GraphBuilder, refine_moving_landmarks
 from linebackend.levenberg_marquardt import LMParams, bound_block_steps, levenberg_marquardt
 from linebackend.tracks import TrackReason
 
@@ -55,6 +55,10 @@ class BatchConfig:
     #: trust region per landmark (rad, |(θ, φ)| of its step), as the iSAM2 mode's
     #: ``final_max_line_step`` (:class:`linebackend.isam.IsamConfig`); ``None``: off
     max_line_step: float | None = 0.2
+    #: landmarks whose step exceeded this (rad) after a poorly modelled LM step are refined
+    #: alone at the new poses, as the iSAM2 mode's ``final_line_refine_step`` (and, as there,
+    #: not on logs weighted with the tiny σ floor); ``None``: off
+    line_refine_step: float | None = 0.01
     outlier_rounds: int = 2
     outlier_chi2: float = CHI2_2DOF[0.999]
     readmit_chi2: float = CHI2_2DOF[0.99]
@@ -92,7 +96,7 @@ def active_graph(builder: GraphBuilder) -> gtsam.NonlinearFactorGraph:
 
 
 def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, frames=(),
-              lines=(), error_of=None):
+              lines=(), error_of=None, builder=None):
     """LM (:mod:`linebackend.levenberg_marquardt`); appends the cost after every iteration."""
     pose_keys = [pose_key(f) for f in frames]
     blocks = [(line_u_key(j), line_w_key(j)) for j in lines]
@@ -122,6 +126,9 @@ def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, fra
         step_converged=poses_settled,
         bound_step=bound_step,
         error_of=error_of,
+        refine=None if builder is None or builder.pixel_sigma < builder.gate_sigma else (
+            lambda values, delta: refine_moving_landmarks(builder, values, delta,
+                                                          config.line_refine_step)),
     )
     costs.extend(result.costs)
     return result.values, result.iterations
@@ -193,7 +200,7 @@ def run_batch(
             costs.append(initial_error)
         estimate, its = _optimise(
             graph, values, config, costs, on_iteration, builder.batch.frozen, builder.frames,
-            builder.landmarks(), error_of=builder.graph_error_function(priors))
+            builder.landmarks(), error_of=builder.graph_error_function(priors), builder=builder)
         iterations += its
         if round_index == config.outlier_rounds:
             break

@@ -83,6 +83,7 @@ from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.factors.line_prior import line_prior_factor
 from linebackend.factors.line_reprojection import LineReprojectionBatch, _GrowingArray
 from linebackend.geometry import orthonormal_from_plucker, plucker_from_orthonormal
+from linebackend.line_refinement import Loss, refine_lines_at_fixed_cameras
 from linebackend.tracks import (
     EXCLUDED_STATES,
     ObservationState,
@@ -1109,6 +1110,52 @@ class GraphBuilder:
             loss = 0.5 * r * r
         return float(np.sum(loss))
 
+    def refine_landmarks_at_poses(self, values: gtsam.Values, line_ids: Iterable[int],
+                                  iterations: int = 20) -> dict[int, tuple[gtsam.Rot3, gtsam.Rot2]]:
+        """Refine landmarks on their active observations with the poses of ``values`` held.
+
+        Each landmark alone (:func:`linebackend.line_refinement.refine_lines_at_fixed_cameras`,
+        the loss of :meth:`line_factors_cost`, so the graph's cost never rises); landmarks with
+        other factors on their values (priors, regularisers) are left out. Returns the new
+        ``(U, W)`` of the landmarks whose cost went down (``values`` is not modified).
+        """
+        wanted = [int(j) for j in line_ids if values.exists(line_u_key(int(j)))]
+        if not wanted:
+            return {}
+        with_others = set(self._rec_line.view[self._rec_active.view & ~self._rec_is_line.view
+                                              & (self._rec_line.view >= 0)].tolist())
+        wanted = [j for j in wanted if j not in with_others]
+        records = self.active_line_records(lines=wanted) if wanted else np.zeros(0, np.int64)
+        records = records[np.isin(self._rec_line.view[records], wanted)]
+        if not len(records):
+            return {}
+        frames = self._rec_frame.view[records]
+        line_ids_of_rows = self._rec_line.view[records]
+        lines, line_index = np.unique(line_ids_of_rows, return_inverse=True)
+        unique_frames, frame_index = np.unique(frames, return_inverse=True)
+        poses = np.array([values.atPose3(pose_key(int(f))).matrix() for f in unique_frames])
+        U0 = np.array([values.atRot3(line_u_key(int(j))).matrix() for j in lines])  # noqa: N806
+        w0 = np.array([(W.c(), W.s()) for W in (values.atRot2(line_w_key(int(j)))
+                                                 for j in lines)])
+        anchors = np.array([self.anchor_of(int(j)) for j in lines]).reshape(-1, 3)
+        kernel = self.config.robust_kernel
+        loss = {RobustKernel.HUBER: Loss.HUBER, RobustKernel.CAUCHY: Loss.CAUCHY}.get(
+            kernel, Loss.QUADRATIC)
+        result = refine_lines_at_fixed_cameras(
+            poses[frame_index, :3, :3], poses[frame_index, :3, 3] - anchors[line_index],
+            U0, w0, self._intrinsics, self._rec_segment.view[records], line_index,
+            sigma_px=self.pixel_sigma, loss=loss,
+            k=self.config.robust_threshold * self.gate_sigma / self.pixel_sigma,
+            iterations=iterations)
+        out = {}
+        for i in np.flatnonzero(result.cost_after < result.cost_before):
+            u_matrix = result.U[i]
+            # re-orthonormalise (the products of exponentials drift by ~1e-16 per step)
+            left, _, right = np.linalg.svd(u_matrix)
+            out[int(lines[i])] = (gtsam.Rot3(left @ right),
+                                  gtsam.Rot2.fromCosSin(*(result.w[i] / np.hypot(*result.w[i]))))
+        return out
+
     def graph_error_function(self, extra: gtsam.NonlinearFactorGraph | None = None):
         """Return ``values -> graph.error(values)`` of the active factors (and ``extra``).
 
@@ -1478,3 +1525,31 @@ class GraphBuilder:
         """Ids of the tracks seen in at least ``min_views`` frames."""
         need = self.config.triangulation.min_views
         return sorted(j for j, t in self.tracks.items() if t.distinct_frames() >= need)
+
+
+def refine_moving_landmarks(builder: GraphBuilder, values: gtsam.Values,
+                            delta: gtsam.VectorValues,
+                            threshold: float | None) -> gtsam.Values | None:
+    """Return ``values`` with the landmarks that stepped far refined alone at their poses.
+
+    The landmarks whose step in ``delta`` exceeded ``threshold`` (rad, norm of (θ, φ)), by
+    :meth:`GraphBuilder.refine_landmarks_at_poses`; ``None`` when none stepped that far or none
+    improved (``threshold`` None: off). Every other value is copied bit for bit.
+    """
+    if threshold is None:
+        return None
+    moving = []
+    for line_id in builder.landmarks():
+        u_key, w_key = line_u_key(line_id), line_w_key(line_id)
+        if delta.exists(u_key) and delta.exists(w_key):
+            theta, phi = delta.at(u_key), delta.at(w_key)
+            if float(theta.dot(theta) + phi.dot(phi)) > threshold * threshold:
+                moving.append(line_id)
+    refined = builder.refine_landmarks_at_poses(values, moving) if moving else {}
+    if not refined:
+        return None
+    out = gtsam.Values(values)
+    for line_id, (U, W) in refined.items():  # noqa: N806
+        out.update(line_u_key(line_id), U)
+        out.update(line_w_key(line_id), W)
+    return out

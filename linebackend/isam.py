@@ -49,7 +49,7 @@ import numpy as np
 
 from linebackend.errors import LineBackendError
 from linebackend.factors.keys import copy_value, line_u_key, line_w_key, pose_key, values_subset
-from linebackend.graph import CHI2_2DOF, GraphBuilder
+from linebackend.graph import CHI2_2DOF, GraphBuilder, refine_moving_landmarks
 from linebackend.levenberg_marquardt import (
     LMParams,
     bound_block_steps,
@@ -138,6 +138,15 @@ class IsamConfig:
     #: variable (measured, growing warehouse 1000 frames: one line's 1.2 rad steps were
     #: rejected six times, λ 1e-5 → 7, and the well-modelled pose steps that followed crawled).
     final_max_line_step: float | None = 0.2
+    #: After each accepted step of the final LM, the landmarks whose step exceeded this norm
+    #: of their tangent (rad) are refined alone at the new poses
+    #: (:meth:`GraphBuilder.refine_landmarks_at_poses`; ``None``: off): a landmark in a valley
+    #: of its own otherwise crawls along it one whole-graph iteration at a time (measured,
+    #: growing warehouse 2000 frames: one landmark of 315 views, 0.15 → 0.02 rad per step,
+    #: fidelity 0.05–0.45, 14 iterations of 1.4 s). Not on a log weighted with the tiny σ
+    #: floor (σ = 0), whose stiff final LM it slowed (measured, noise-free corridor: the
+    #: median ATE over 5 seeds 1.1 → 2.4 cm).
+    final_line_refine_step: float | None = 0.01
     #: Gate-and-readmit rounds of :meth:`finish` (each converges again; they stop as soon as a
     #: round changes nothing). Multi-pass tracks need several: what the online gate removed
     #: on the second pass before the loop closure comes back a part at a time as the lines
@@ -498,7 +507,8 @@ class IsamRunner:
             lm = levenberg_marquardt(graph, values, params, frozen=self.builder.batch.frozen,
                                      step_converged=self._poses_settled,
                                      bound_step=self._bound_line_steps,
-                                     error_of=self._graph_error_function())
+                                     error_of=self._graph_error_function(),
+                                     refine=None if self._stiff else self._refine_moving_landmarks)
         except RuntimeError as exc:
             if not is_indeterminant(exc):
                 raise
@@ -556,6 +566,12 @@ class IsamRunner:
             return delta
         blocks = [(line_u_key(j), line_w_key(j)) for j in self.builder.landmarks()]
         return bound_block_steps(delta, blocks, limit)
+
+    def _refine_moving_landmarks(self, values: gtsam.Values,
+                                 delta: gtsam.VectorValues) -> gtsam.Values | None:
+        """Refine alone the landmarks that stepped more than ``final_line_refine_step``."""
+        return refine_moving_landmarks(self.builder, values, delta,
+                                       self.config.final_line_refine_step)
 
     def _poses_settled(self, delta: gtsam.VectorValues) -> bool:
         """Whether an LM step moved no pose by more than ``final_pose_step_tol``."""

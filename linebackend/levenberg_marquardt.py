@@ -16,6 +16,9 @@ model fidelity (actual / predicted decrease) is at least ``min_model_fidelity`` 
 ``λ /= lambda_factor`` — else ``λ *= lambda_factor`` and the step is retried, giving up when λ
 exceeds ``lambda_upper_bound``. A singular damped system (``IndeterminantLinearSystem``) counts
 as a rejected step. Convergence: relative or absolute cost decrease at most the tolerances.
+An optional ``refine`` step after an accepted one whose fidelity was poor (e.g. landmarks
+refined alone at the new poses) is kept only where it does not raise the cost; the decrease
+tested for convergence is that of the whole iteration.
 """
 
 from __future__ import annotations
@@ -50,6 +53,12 @@ class LMParams:
     #: step and an accepted damped one when one direction is strongly non-linear.
     lambda_schedule: str = "fixed"
     lambda_lower_bound: float = 1e-12
+    #: ``refine`` (see :func:`levenberg_marquardt`) runs after an accepted step whose model
+    #: fidelity (actual / predicted decrease) is below this: where the quadratic model failed
+    #: (measured, warehouse logs: refining after every step made the well-modelled 1000-frame
+    #: log's first round 13 iterations instead of 8; after poorly modelled steps only, the
+    #: 2000-frame log's 22 → 8).
+    refine_below_fidelity: float = 0.5
 
 
 @dataclass
@@ -64,6 +73,8 @@ class LMResult:
     stop: str = "converged"
     #: Damped linear systems solved (accepted and rejected trial steps).
     solves: int = 0
+    #: Accepted steps after which ``refine`` lowered the cost further (or kept it).
+    refined: int = 0
 
 
 def is_indeterminant(exc: BaseException) -> bool:
@@ -128,6 +139,7 @@ def levenberg_marquardt(
     step_converged: Callable[[gtsam.VectorValues], bool] | None = None,
     bound_step: Callable[[gtsam.VectorValues], gtsam.VectorValues] | None = None,
     error_of: Callable[[gtsam.Values], float] | None = None,
+    refine: Callable[[gtsam.Values, gtsam.VectorValues], gtsam.Values | None] | None = None,
 ) -> LMResult:
     """Minimise ``graph.error`` from ``initial`` (see the module docstring).
 
@@ -142,7 +154,10 @@ def levenberg_marquardt(
     step (a trust region per block of variables, e.g. :func:`bound_block_steps`); the step
     taken, its predicted decrease and its fidelity are then those of the shortened step.
     ``error_of(values)``, if given, computes ``graph.error(values)`` (e.g. without a Python
-    callback per factor); it must be the same function.
+    callback per factor); it must be the same function. ``refine(values, delta)``, if given,
+    is called after an accepted step ``delta`` whose fidelity is below
+    ``params.refine_below_fidelity`` and may return other values (same keys),
+    taken when their cost is not higher (counted in :attr:`LMResult.refined`).
     """
     if frozen is None:
         frozen = _not_frozen
@@ -219,6 +234,13 @@ def levenberg_marquardt(
                 return result
         previous = error
         values, error = candidate, new_error
+        if refine is not None and fidelity < params.refine_below_fidelity:
+            refined = refine(values, delta)
+            if refined is not None:
+                refined_error = graph_error(refined)
+                if refined_error <= error:
+                    values, error = refined, refined_error
+                    result.refined += 1
         result.iterations += 1
         result.costs.append(error)
         if on_iteration is not None:

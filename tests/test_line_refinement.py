@@ -1,0 +1,197 @@
+"""Landmarks refined alone at fixed poses (linebackend.line_refinement, the final LM's refine step).
+
+Independent references: GTSAM's own robust losses and ``Rot3.Expmap``; the GTSAM error of the
+line factors (the cost may never rise); the simulator's true lines (a landmark turned off its
+line comes back to it at the true poses).
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from linebackend.datasets.synthetic import ObservationConfig, simulate
+from linebackend.evaluation import line_angle_deg, point_line_distance
+from linebackend.factors.keys import line_u_key, line_w_key, pose_key
+from linebackend.graph import GraphBuilder, refine_moving_landmarks
+from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt
+from linebackend.line_refinement import Loss, exp_so3, row_losses
+
+
+def test_exp_so3_is_gtsams_expmap():
+    rng = np.random.default_rng(0)
+    vectors = np.concatenate([rng.normal(size=(20, 3)), 1e-7 * rng.normal(size=(5, 3)),
+                              np.zeros((1, 3)), [[np.pi - 1e-3, 0.0, 0.0]]])
+    ours = exp_so3(vectors)
+    for vector, matrix in zip(vectors, ours, strict=True):
+        np.testing.assert_allclose(matrix, gtsam.Rot3.Expmap(vector).matrix(), atol=1e-14)
+
+
+@pytest.mark.parametrize("loss, estimator", [
+    (Loss.HUBER, gtsam.noiseModel.mEstimator.Huber.Create(2.45)),
+    (Loss.CAUCHY, gtsam.noiseModel.mEstimator.Cauchy.Create(2.45)),
+])
+def test_row_losses_are_gtsams(loss, estimator):
+    r = np.array([0.0, 0.3, 1.0, 2.44, 2.46, 5.0, 80.0])
+    values, weights = row_losses(r, loss, 2.45)
+    np.testing.assert_allclose(values, [estimator.loss(x) for x in r], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(weights, [estimator.weight(x) for x in r], rtol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def room():
+    """A room log (σ = 1 px, 5 % wrong associations) built at its true poses."""
+    log = simulate("room", frames=40, seed=3,
+                   config=ObservationConfig(pixel_sigma=1.0, outlier_rate=0.05))
+    builder = GraphBuilder(log.header)
+    values = gtsam.Values()
+    for frame in log.frames:
+        increment = builder.add_frame(frame, values)
+        for key in increment.values.keys():
+            symbol = chr(gtsam.Symbol(key).chr())
+            if symbol == "x":
+                values.insert(key, log.groundtruth.poses[frame.frame])
+            elif not values.exists(key):
+                copy = (increment.values.atRot3 if symbol == "u" else increment.values.atRot2)
+                values.insert(key, copy(key))
+    return log, builder, values
+
+
+def _turned(builder, values, line_id, degrees):
+    """``values`` with landmark ``line_id`` turned by ``degrees`` about its closest point."""
+    out = gtsam.Values(values)
+    d, m = builder.line_from_values(line_id, values)
+    p0 = np.cross(d, m)
+    axis = np.cross(d, [0.0, 0.0, 1.0])
+    axis /= np.linalg.norm(axis)
+    d_turned = gtsam.Rot3.AxisAngle(axis, np.radians(degrees)).matrix() @ d
+    U, W = builder.line_values(line_id, d_turned, np.cross(p0, d_turned))  # noqa: N806
+    out.update(line_u_key(line_id), U)
+    out.update(line_w_key(line_id), W)
+    return out
+
+
+def _line_factors_error(builder, values, line_id):
+    """GTSAM's error of the landmark's active line factors (the robust noise model's loss)."""
+    return sum(builder.records[record].factor.error(values)
+               for _, _, record in builder.active_line_observations(lines=[line_id]))
+
+
+def _gtsam_optimum(builder, values, line_id):
+    """The landmark's optimum by GTSAM's own LM, its poses held by ``NonlinearEqualityPose3``."""
+    graph = gtsam.NonlinearFactorGraph()
+    initial = gtsam.Values()
+    for _, _, record in builder.active_line_observations(lines=[line_id]):
+        factor = builder.records[record].factor
+        graph.add(factor)
+        for key in factor.keys():
+            if not initial.exists(key):
+                if chr(gtsam.Symbol(key).chr()) == "x":
+                    initial.insert(key, values.atPose3(key))
+                    graph.add(gtsam.NonlinearEqualityPose3(key, values.atPose3(key)))
+                elif chr(gtsam.Symbol(key).chr()) == "u":
+                    initial.insert(key, values.atRot3(key))
+                else:
+                    initial.insert(key, values.atRot2(key))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-14)
+    params.setAbsoluteErrorTol(1e-14)
+    params.setMaxIterations(200)
+    return gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+
+
+def test_turned_landmarks_return_to_their_optimum_and_true_lines(room):
+    log, builder, values = room
+    chosen = [j for j in builder.landmarks()
+              if len(builder.active_line_observations(lines=[j])) >= 8][:6]
+    assert len(chosen) == 6
+    turned = values
+    for degrees, line_id in zip((3.0, -5.0, 8.0, 2.0, -10.0, 4.0), chosen, strict=True):
+        turned = _turned(builder, turned, line_id, degrees)
+    refined = builder.refine_landmarks_at_poses(turned, chosen)
+    assert set(refined) == set(chosen)
+    for line_id in chosen:
+        U, W = refined[line_id]  # noqa: N806
+        after = gtsam.Values(turned)
+        after.update(line_u_key(line_id), U)
+        after.update(line_w_key(line_id), W)
+        d, m = builder.line_from_values(line_id, after)
+        d_ref, m_ref = builder.line_from_values(line_id, _gtsam_optimum(builder, turned, line_id))
+        p, q = log.groundtruth.lines[line_id]
+        assert line_angle_deg(d, d_ref) < 0.01
+        assert point_line_distance(0.5 * (p + q), d, m) == pytest.approx(
+            point_line_distance(0.5 * (p + q), d_ref, m_ref), abs=1e-3)
+        # and near the truth (8+ views at σ = 1 px: the optimum itself is up to ~2° off)
+        assert line_angle_deg(d, q - p) < 3.0
+        assert point_line_distance(0.5 * (p + q), d, m) < 0.1
+        # GTSAM's own error of the landmark's factors went down
+        assert _line_factors_error(builder, after, line_id) < _line_factors_error(
+            builder, turned, line_id)
+
+
+def test_refine_moving_landmarks_leaves_the_rest_bit_for_bit(room):
+    _, builder, values = room
+    line_id = builder.landmarks()[0]
+    turned = _turned(builder, values, line_id, 6.0)
+    delta = turned.zeroVectors()
+    assert refine_moving_landmarks(builder, turned, delta, 0.01) is None  # nothing moved
+    moved = gtsam.VectorValues()
+    for key in turned.keys():
+        step = delta.at(key)
+        moved.insert(key, np.array([0.02, 0.0, 0.0]) if key == line_u_key(line_id) else step)
+    delta = moved
+    assert refine_moving_landmarks(builder, turned, delta, None) is None  # off
+    out = refine_moving_landmarks(builder, turned, delta, 0.01)
+    assert out is not None
+    for key in turned.keys():
+        symbol = chr(gtsam.Symbol(key).chr())
+        if key in (line_u_key(line_id), line_w_key(line_id)):
+            continue
+        if symbol == "x":
+            assert out.atPose3(key).equals(turned.atPose3(key), 0.0)
+        elif symbol == "u":
+            assert out.atRot3(key).equals(turned.atRot3(key), 0.0)
+        else:
+            assert out.atRot2(key).equals(turned.atRot2(key), 0.0)
+    graph = gtsam.NonlinearFactorGraph()
+    for record in builder.active_records():
+        graph.add(builder.records[record].factor)
+    assert graph.error(out) < graph.error(turned)
+    assert not out.atRot3(line_u_key(line_id)).equals(turned.atRot3(line_u_key(line_id)), 0.0)
+    assert out.atPose3(pose_key(0)).equals(turned.atPose3(pose_key(0)), 0.0)
+
+
+def _pose_prior_problem():
+    key = pose_key(0)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 0.1)))
+    initial = gtsam.Values()
+    initial.insert(key, gtsam.Pose3(gtsam.Rot3.Rodrigues(0.3, -0.2, 0.1), [1.0, 2.0, -1.0]))
+    return key, graph, initial
+
+
+def test_lm_keeps_a_refine_step_only_when_it_does_not_raise_the_cost():
+    key, graph, initial = _pose_prior_problem()
+    plain = levenberg_marquardt(graph, initial, LMParams())
+    params = LMParams(refine_below_fidelity=10.0)  # a refine after every step
+
+    def worse(values, delta):  # noqa: ARG001
+        out = gtsam.Values(values)
+        out.update(key, gtsam.Pose3(gtsam.Rot3(), [5.0, 5.0, 5.0]))
+        return out
+
+    result = levenberg_marquardt(graph, initial, params, refine=worse)
+    assert result.refined == 0
+    assert result.values.atPose3(key).equals(plain.values.atPose3(key), 1e-12)
+
+    def to_optimum(values, delta):  # noqa: ARG001
+        out = gtsam.Values(values)
+        out.update(key, gtsam.Pose3())
+        return out
+
+    result = levenberg_marquardt(graph, initial, params, refine=to_optimum)
+    assert result.refined >= 1
+    assert result.error == pytest.approx(0.0, abs=1e-20)
+    # the default calls it only after poorly modelled steps: none on this quadratic problem
+    assert levenberg_marquardt(graph, initial, LMParams(), refine=to_optimum).refined == 0
