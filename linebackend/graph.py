@@ -136,6 +136,11 @@ MIN_PIXEL_SIGMA = 1e-2
 CHI2_2DOF = {0.95: 5.991, 0.99: 9.210, 0.995: 10.597, 0.999: 13.816}
 
 
+#: Gauss–Newton iterations from each start of :meth:`GraphBuilder._best_basin` (a start 20° off
+#: its valley's line needs more than the triangulation's few; the refinement stops early).
+BASIN_REFINE_ITERATIONS = 20
+
+
 class RobustKernel(enum.Enum):
     """Robust kernel of the line reprojection factors."""
 
@@ -1461,6 +1466,10 @@ class GraphBuilder:
             R, t, segments = R_all[inliers], t_all[inliers], s_all[inliers]  # noqa: N806
             d, m = refine_line(self.K, R, t, segments, result.direction, result.moment,
                                max(self._triangulation.refine_iterations, 1))
+            if len(inliers) < n:  # views left out: is there a line that explains more of them?
+                d, m, inliers = self._best_basin(track, R_all, t_all, s_all, d, m, inliers,
+                                                 estimate)
+                R, t, segments = R_all[inliers], t_all[inliers], s_all[inliers]  # noqa: N806
             # The fit must be as good as the pixel σ says: a wrong line in a nearly degenerate
             # plane of views "fits" within max_reprojection_px while its linearised σ looks
             # small (measured, warehouse: 0.7° claimed, 82° off, 187 views).
@@ -1480,6 +1489,52 @@ class GraphBuilder:
                 track.line_id, result.direction, result.moment, tuple(inliers), u,
                 *self._quality(status, R, t, segments, d, m))
         return out
+
+    def _best_basin(self, track: Track, R_all, t_all, s_all, d, m, inliers: list[int],  # noqa: N803
+                    estimate) -> tuple[np.ndarray, np.ndarray, list[int]]:
+        """Return the line of a track's views in the best of a few basins of their cost.
+
+        A track seen from views nearly coplanar with its line (motion nearly along it) has a
+        cost with several valleys within that plane; a line-only estimate that leaves views out
+        may sit in the wrong one (measured, growing warehouse 500 frames, line 181: 40 of 44
+        views, 21° off the truth with a claimed σ of 0.23°, where the line 3° off fits all 44
+        with a third of the cost). Starts: the line turned by ±10° and ±20° about the normal
+        of the plane through it and its cameras' centroid; each is refined on every view, then
+        on the views it explains (:meth:`_assign_observations`). The winner explains the most
+        distinct frames, ties broken by the lower cost on its inliers.
+        """
+        def score(line_inliers, dd, mm):
+            frames = len({track.frames[k] for k in line_inliers})
+            if not line_inliers:
+                return (frames, 0.0)
+            e = reprojection_errors_px(self.K, R_all[line_inliers], t_all[line_inliers],
+                                       s_all[line_inliers], dd, mm)
+            return (frames, -float(np.sum(e * e)))
+
+        iterations = max(self._triangulation.refine_iterations, BASIN_REFINE_ITERATIONS)
+        best = (score(inliers, d, m), d, m, inliers)
+        unit = d / np.linalg.norm(d)
+        p0 = np.cross(unit, m)
+        centroid = t_all[inliers].mean(axis=0)
+        closest = p0 + ((centroid - p0) @ unit) * unit
+        normal = np.cross(unit, centroid - closest)
+        if not np.linalg.norm(normal) > 1e-9:
+            return d, m, inliers
+        normal /= np.linalg.norm(normal)
+        for degrees in (-20.0, -10.0, 10.0, 20.0):
+            turned = gtsam.Rot3.AxisAngle(normal, math.radians(degrees)).matrix() @ unit
+            dd, mm = refine_line(self.K, R_all, t_all, s_all, turned, np.cross(closest, turned),
+                                 iterations)
+            found, _ = self._assign_observations(track, dd, mm, estimate, None)
+            if len({track.frames[k] for k in found}) < self._triangulation.min_views:
+                continue
+            dd, mm = refine_line(self.K, R_all[found], t_all[found], s_all[found], dd, mm,
+                                 iterations)
+            found, _ = self._assign_observations(track, dd, mm, estimate, None)
+            candidate = (score(found, dd, mm), dd, mm, found)
+            if candidate[0] > best[0]:
+                best = candidate
+        return best[1], best[2], best[3]
 
     def line_covariance_world(
         self, track: Track, observations: list[int], estimate: gtsam.Values,

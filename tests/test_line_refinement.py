@@ -195,3 +195,65 @@ def test_lm_keeps_a_refine_step_only_when_it_does_not_raise_the_cost():
     assert result.error == pytest.approx(0.0, abs=1e-20)
     # the default calls it only after poorly modelled steps: none on this quadratic problem
     assert levenberg_marquardt(graph, initial, LMParams(), refine=to_optimum).refined == 0
+
+
+def _forward_along_a_line(seed: int = 0):
+    """44 frames driving 4.5 m nearly along a 0.86 m line 1.6 m aside (4° off the motion).
+
+    The geometry of the growing warehouse's line 181 (500 frames): every view nearly coplanar
+    with the line, σ = 0.8 px. Returns the builder (every frame added, true poses), the values
+    and the true line (d, m).
+    """
+    from linebackend.types import Frame, PinholeCamera, SegmentLogHeader
+
+    rng = np.random.default_rng(seed)
+    camera = PinholeCamera(width=640, height=480, fx=500.0, fy=500.0, cx=319.5, cy=239.5)
+    header = SegmentLogHeader(camera=camera, pixel_sigma=0.8,
+                              odometry_sigma=(0.01, 0.01, 0.01, 0.05, 0.05, 0.05))
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])  # noqa: N806
+    p, q = np.array([11.0, 3.5, 1.37]), np.array([11.0, 2.64, 1.37])
+    world_R_camera = np.array([[-1.0, 0, 0], [0, 0, -1], [0, -1, 0]])  # looking along −y
+    builder = GraphBuilder(header)
+    values = gtsam.Values()
+    previous = None
+    for frame, y in enumerate(np.linspace(8.9, 5.4, 44)):
+        centre = np.array([9.4 + 0.07 * (8.9 - y), y, 1.55 + 0.02 * rng.normal()])
+        pose = gtsam.Pose3(gtsam.Rot3(world_R_camera), centre)
+        pixels = []
+        for point in (p, q):
+            x = K @ (world_R_camera.T @ (point - centre))
+            pixels.extend(x[:2] / x[2] + rng.normal(0.0, 0.8, 2))
+        odometry = None if previous is None else previous.between(pose)
+        builder.add_frame(Frame(frame, float(frame), pose, odometry, np.array([7]),
+                                np.array([pixels])), values)
+        values.insert(pose_key(frame), pose)
+        previous = pose
+    d = (q - p) / np.linalg.norm(q - p)
+    return builder, values, (d, np.cross(p, d))
+
+
+@pytest.mark.parametrize("degrees", [-21.0, 21.0, 30.0])
+def test_a_line_only_estimate_that_leaves_views_out_moves_to_a_line_that_explains_them(degrees):
+    from linebackend.triangulation import reprojection_errors_px
+
+    builder, values, (d_true, m_true) = _forward_along_a_line()
+    track = builder.tracks[7]
+    R, t, segments = builder.views(track, range(len(track)), values)  # noqa: N806
+    # a line in a wrong valley: the true line turned about the normal of the views' plane
+    p0 = np.cross(d_true, m_true)
+    centroid = t.mean(axis=0)
+    closest = p0 + ((centroid - p0) @ d_true) * d_true
+    normal = np.cross(d_true, centroid - closest)
+    normal /= np.linalg.norm(normal)
+    d_wrong = gtsam.Rot3.AxisAngle(normal, np.radians(degrees)).matrix() @ d_true
+    m_wrong = np.cross(closest, d_wrong)
+    gate = builder.config.triangulation.max_reprojection_px
+    fits = np.abs(reprojection_errors_px(builder.K, R, t, segments, d_wrong, m_wrong)).max(axis=1)
+    wrong_inliers = [int(k) for k in np.flatnonzero(fits <= gate)]
+    assert 3 <= len(wrong_inliers) < len(track) - 2
+    d, m, inliers = builder._best_basin(track, R, t, segments, d_wrong, m_wrong, wrong_inliers,
+                                        values)
+    # checked independently of the rule: every view now within the gate
+    fits = np.abs(reprojection_errors_px(builder.K, R, t, segments, d, m)).max(axis=1)
+    assert sorted(inliers) == [int(k) for k in np.flatnonzero(fits <= gate)]
+    assert len(inliers) == len(track)
