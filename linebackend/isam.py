@@ -138,12 +138,13 @@ class IsamConfig:
     #: variable (measured, growing warehouse 1000 frames: one line's 1.2 rad steps were
     #: rejected six times, λ 1e-5 → 7, and the well-modelled pose steps that followed crawled).
     final_max_line_step: float | None = 0.2
-    #: After each accepted step of the final LM, the landmarks whose step exceeded this norm
-    #: of their tangent (rad) are refined alone at the new poses
-    #: (:meth:`GraphBuilder.refine_landmarks_at_poses`; ``None``: off): a landmark in a valley
-    #: of its own otherwise crawls along it one whole-graph iteration at a time (measured,
-    #: growing warehouse 2000 frames: one landmark of 315 views, 0.15 → 0.02 rad per step,
-    #: fidelity 0.05–0.45, 14 iterations of 1.4 s). Not on a log weighted with the tiny σ
+    #: After an accepted step of the final LM whose model fidelity is below
+    #: ``LMParams.refine_below_fidelity``, the landmarks whose step exceeded this norm of their
+    #: tangent (rad) are refined alone at the new poses (:func:`refine_moving_landmarks`;
+    #: ``None``: off): a landmark in a valley of its own otherwise crawls along it one
+    #: whole-graph iteration at a time (measured, growing warehouse 2000 frames: one landmark
+    #: of 315 views, 0.15 → 0.02 rad per step, fidelity 0.05–0.45, 14 iterations of 1.4 s; with
+    #: this the round took 6 iterations instead of 22). Not on a log weighted with the tiny σ
     #: floor (σ = 0), whose stiff final LM it slowed (measured, noise-free corridor: the
     #: median ATE over 5 seeds 1.1 → 2.4 cm).
     final_line_refine_step: float | None = 0.01

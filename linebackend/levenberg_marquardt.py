@@ -56,8 +56,8 @@ class LMParams:
     #: ``refine`` (see :func:`levenberg_marquardt`) runs after an accepted step whose model
     #: fidelity (actual / predicted decrease) is below this: where the quadratic model failed
     #: (measured, warehouse logs: refining after every step made the well-modelled 1000-frame
-    #: log's first round 13 iterations instead of 8; after poorly modelled steps only, the
-    #: 2000-frame log's 22 → 8).
+    #: log's first round 13 iterations instead of 8; after poorly modelled steps only, that
+    #: log is unchanged and the 2000-frame log's first round 22 → 6).
     refine_below_fidelity: float = 0.5
 
 
