@@ -83,7 +83,7 @@ from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.factors.line_prior import line_prior_factor
 from linebackend.factors.line_reprojection import LineReprojectionBatch, _GrowingArray
 from linebackend.geometry import orthonormal_from_plucker, plucker_from_orthonormal
-from linebackend.line_refinement import Loss, refine_lines_at_fixed_cameras
+from linebackend.line_refinement import Loss, refine_lines_at_fixed_cameras, row_losses
 from linebackend.tracks import (
     EXCLUDED_STATES,
     ObservationState,
@@ -1105,15 +1105,12 @@ class GraphBuilder:
         squared = self._squared_errors(self._rec_frame.view[records], self._rec_line.view[records],
                                        self._rec_segment.view[records], values)
         r = np.sqrt(squared) / self.pixel_sigma
-        k = self.config.robust_threshold * self.gate_sigma / self.pixel_sigma
-        kernel = self.config.robust_kernel
-        if kernel is RobustKernel.HUBER:
-            loss = np.where(r <= k, 0.5 * r * r, k * (r - 0.5 * k))
-        elif kernel is RobustKernel.CAUCHY:
-            loss = 0.5 * k * k * np.log1p((r / k) ** 2)
-        else:
-            loss = 0.5 * r * r
+        loss, _ = row_losses(r, Loss(self.config.robust_kernel.value), self._robust_k())
         return float(np.sum(loss))
+
+    def _robust_k(self) -> float:
+        """Return the robust threshold on a line factor's whitened norm (|e| / pixel σ)."""
+        return self.config.robust_threshold * self.gate_sigma / self.pixel_sigma
 
     def refine_landmarks_at_poses(self, values: gtsam.Values, line_ids: Iterable[int],
                                   iterations: int = 20) -> dict[int, tuple[gtsam.Rot3, gtsam.Rot2]]:
@@ -1143,15 +1140,11 @@ class GraphBuilder:
         w0 = np.array([(W.c(), W.s()) for W in (values.atRot2(line_w_key(int(j)))
                                                  for j in lines)])
         anchors = np.array([self.anchor_of(int(j)) for j in lines]).reshape(-1, 3)
-        kernel = self.config.robust_kernel
-        loss = {RobustKernel.HUBER: Loss.HUBER, RobustKernel.CAUCHY: Loss.CAUCHY}.get(
-            kernel, Loss.QUADRATIC)
         result = refine_lines_at_fixed_cameras(
             poses[frame_index, :3, :3], poses[frame_index, :3, 3] - anchors[line_index],
             U0, w0, self._intrinsics, self._rec_segment.view[records], line_index,
-            sigma_px=self.pixel_sigma, loss=loss,
-            k=self.config.robust_threshold * self.gate_sigma / self.pixel_sigma,
-            iterations=iterations)
+            sigma_px=self.pixel_sigma, loss=Loss(self.config.robust_kernel.value),
+            k=self._robust_k(), iterations=iterations)
         out = {}
         for i in np.flatnonzero(result.cost_after < result.cost_before):
             u_matrix = result.U[i]

@@ -45,7 +45,7 @@ from linebackend.triangulation import line_reprojection_errors
 
 
 class Loss(enum.Enum):
-    """The robust loss of a row's whitened norm (the graph's ``RobustKernel``)."""
+    """The robust loss of a row's whitened norm (values those of the graph's ``RobustKernel``)."""
 
     QUADRATIC = "none"
     HUBER = "huber"
@@ -72,8 +72,8 @@ def row_losses(r: np.ndarray, loss: Loss, k: float) -> tuple[np.ndarray, np.ndar
             weights = np.where(inside, 1.0, k / np.where(inside, 1.0, r))
         return np.where(inside, 0.5 * r * r, k * (r - 0.5 * k)), weights
     if loss is Loss.CAUCHY:
-        q = 1.0 + (r / k) ** 2
-        return 0.5 * k * k * np.log(q), 1.0 / q
+        ratio2 = (r / k) ** 2
+        return 0.5 * k * k * np.log1p(ratio2), 1.0 / (1.0 + ratio2)
     return 0.5 * r * r, np.ones_like(r)
 
 
