@@ -333,50 +333,62 @@ class _Vote:
 
     def __init__(self, K, rotations, centres, groups, x, sigma, sign, p0, directions,  # noqa: N803
                  lines, config, image_size, frames):
-        self.K, self.rotations, self.centres = K, rotations, centres
-        self.groups, self.sign, self.p0, self.directions = groups, sign, p0, directions
+        self.groups, self.sign = groups, sign
         self.lines = lines
         self.inner = x - config.consistency_sigmas * sigma
         self.margin = config.vote_margin_px
         self.min_depth = config.min_depth_m
         self.width, self.height = float(image_size[0]), float(image_size[1])
+        # The line's point p0 + λ d in each row's camera is a + λ e (a = Rᵀ (p0 − t),
+        # e = Rᵀ d), and K (a + λ e) its homogeneous pixel: made once, per row.
+        K = np.asarray(K, dtype=float)  # noqa: N806
+        self.camera_a = np.einsum("nji,nj->ni", rotations, p0[groups] - centres)
+        self.camera_e = np.einsum("nji,nj->ni", rotations, directions[groups])
+        self.pixel_a = self.camera_a @ K.T
+        self.pixel_e = self.camera_e @ K.T
         self.keys = None
         if frames is not None:
-            pairs = np.stack([groups, np.asarray(frames, dtype=np.int64)], axis=1)
-            _, self.keys = np.unique(pairs, axis=0, return_inverse=True)
-            self.keys = self.keys.reshape(-1)
+            frames = np.asarray(frames, dtype=np.int64).reshape(-1)
+            if frames.size:
+                frames = frames - frames.min()
+                # one key per (line, frame), ordered as the pairs sorted line-major
+                _, self.keys = np.unique(groups * (int(frames.max()) + 1) + frames,
+                                         return_inverse=True)
+                self.keys = self.keys.reshape(-1)
+            else:
+                self.keys = np.zeros(0, dtype=np.int64)
 
     def __call__(self, bound: np.ndarray, active: np.ndarray) -> np.ndarray:
         """Per line and candidate: the views that contradict ``bound`` ``(lines, k)``."""
         rows = np.flatnonzero(active[self.groups])
         g = self.groups[rows]
         b = bound[g]  # (n, k)
-        point = self.p0[g][:, None, :] + (self.sign * b)[..., None] * self.directions[g][:, None, :]
-        camera = np.einsum("nji,nkj->nki", self.rotations[rows],
-                           point - self.centres[rows][:, None, :])
-        pixel = camera @ self.K.T
+        lam = (self.sign * b)[..., None]  # λ of the candidate, (n, k, 1)
+        depth = self.camera_a[rows, None, 2] + lam[..., 0] * self.camera_e[rows, None, 2]
+        pixel = self.pixel_a[rows, None, :] + lam * self.pixel_e[rows, None, :]
         with np.errstate(divide="ignore", invalid="ignore"):
             u = pixel[..., 0] / pixel[..., 2]
             v = pixel[..., 1] / pixel[..., 2]
-        seen = ((camera[..., 2] > self.min_depth)
+        seen = ((depth > self.min_depth)
                 & (u >= self.margin) & (u <= self.width - 1.0 - self.margin)
                 & (v >= self.margin) & (v <= self.height - 1.0 - self.margin))
         inward = self.inner[rows][:, None] > b
-        out = np.zeros((self.lines, b.shape[1]), dtype=np.int64)
+        columns = b.shape[1]
+        column = np.arange(columns)
         if self.keys is None:
-            for column in range(b.shape[1]):
-                out[:, column] = np.bincount(g, seen[:, column] & inward[:, column],
-                                             minlength=self.lines)
-            return out
+            flat = (g[:, None] * columns + column).ravel()
+            against = np.bincount(flat, (seen & inward).ravel(), minlength=self.lines * columns)
+            return against.reshape(self.lines, columns).astype(np.int64)
         keys = self.keys[rows]
         size = int(self.keys.max()) + 1
         key_group = np.zeros(size, dtype=np.int64)
         key_group[keys] = g
-        for column in range(b.shape[1]):
-            reached = np.bincount(keys, ~inward[:, column], minlength=size) > 0
-            looked = np.bincount(keys, seen[:, column], minlength=size) > 0
-            out[:, column] = np.bincount(key_group[looked & ~reached], minlength=self.lines)
-        return out
+        flat = (keys[:, None] * columns + column).ravel()
+        reached = np.bincount(flat, (~inward).ravel(), minlength=size * columns) > 0
+        looked = np.bincount(flat, seen.ravel(), minlength=size * columns) > 0
+        flat = (key_group[:, None] * columns + column).ravel()
+        against = np.bincount(flat, (looked & ~reached), minlength=self.lines * columns)
+        return against.reshape(self.lines, columns).astype(np.int64)
 
 
 def _fallback_ends(

@@ -504,9 +504,12 @@ class GraphBuilder:
         self.triangulation_attempts = 0
         self.retry_check_seconds = 0.0
         self._readmit: list[tuple[int, int]] = []
-        # pose matrices by frame, valid for one estimate object (iSAM2 makes a new one per step)
+        # pose matrices by frame row (self._frame_row), valid for one estimate object (iSAM2
+        # makes a new one per step); a row is read from the estimate the first time it is asked
+        self._frame_row: dict[int, int] = {}
         self._pose_cache_owner: object = object()
-        self._pose_cache: dict[int, np.ndarray] = {}
+        self._pose_rows = np.zeros((0, 4, 4))
+        self._pose_filled = np.zeros(0, dtype=bool)
 
     # -- helpers ---------------------------------------------------------------------------------
 
@@ -568,19 +571,30 @@ class GraphBuilder:
         Poses from ``estimate`` (else the initial guesses); ``current`` = (frame, pose) overrides
         one frame (the frame being added).
         """
-        if estimate is not self._pose_cache_owner:
-            self._pose_cache_owner, self._pose_cache = estimate, {}
-        cache = self._pose_cache
-        matrices = np.empty((len(observations), 4, 4))
-        for i, k in enumerate(observations):
-            f = track.frames[k]
-            if current is not None and f == current[0]:
-                matrices[i] = current[1].matrix()
-                continue
-            matrix = cache.get(f)
-            if matrix is None:
-                matrix = cache[f] = self._pose(f, estimate).matrix()
-            matrices[i] = matrix
+        frame_row = self._frame_row
+        if estimate is not self._pose_cache_owner or len(self._pose_filled) != len(frame_row):
+            if estimate is not self._pose_cache_owner:
+                self._pose_filled = np.zeros(len(frame_row), dtype=bool)
+            else:  # frames were added since: keep the rows read so far
+                self._pose_filled = np.concatenate(
+                    [self._pose_filled, np.zeros(len(frame_row) - len(self._pose_filled), bool)])
+            self._pose_cache_owner = estimate
+            if len(self._pose_rows) < len(frame_row):
+                grown = np.zeros((max(len(frame_row), 2 * len(self._pose_rows)), 4, 4))
+                grown[: len(self._pose_rows)] = self._pose_rows
+                self._pose_rows = grown
+        frames = [track.frames[k] for k in observations]
+        rows = np.array([frame_row[f] for f in frames], dtype=np.int64)
+        missing = rows[~self._pose_filled[rows]]
+        if missing.size:
+            for row in np.unique(missing).tolist():
+                self._pose_rows[row] = self._pose(self.frames[row], estimate).matrix()
+            self._pose_filled[missing] = True
+        matrices = self._pose_rows[rows]
+        if current is not None:
+            here = np.array(frames) == current[0]
+            if here.any():
+                matrices[here] = current[1].matrix()
         segments = np.array([track.segments_px[k] for k in observations]).reshape(-1, 4)
         return matrices[:, :3, :3], matrices[:, :3, 3], segments
 
@@ -656,6 +670,7 @@ class GraphBuilder:
         f = int(frame.frame)
         records, guess, dead_reckoned = self._motion_factors(frame, estimate)
         values.insert(pose_key(f), guess)
+        self._frame_row[f] = len(self.frames)
         self.frames.append(f)
         self.stamps[f] = float(frame.stamp)
         self.initial_poses[f] = dead_reckoned
