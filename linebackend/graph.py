@@ -510,6 +510,8 @@ class GraphBuilder:
         self._pose_cache_owner: object = object()
         self._pose_rows = np.zeros((0, 4, 4))
         self._pose_filled = np.zeros(0, dtype=bool)
+        # per track: (pose rows, segments (n, 4), observations covered), see _track_arrays
+        self._track_cache: dict[int, tuple[np.ndarray, np.ndarray, int]] = {}
 
     # -- helpers ---------------------------------------------------------------------------------
 
@@ -583,20 +585,42 @@ class GraphBuilder:
                 grown = np.zeros((max(len(frame_row), 2 * len(self._pose_rows)), 4, 4))
                 grown[: len(self._pose_rows)] = self._pose_rows
                 self._pose_rows = grown
-        frames = [track.frames[k] for k in observations]
-        rows = np.array([frame_row[f] for f in frames], dtype=np.int64)
+        track_rows, track_segments = self._track_arrays(track)
+        index = np.asarray(observations if not isinstance(observations, range)
+                           else np.arange(observations.start, observations.stop,
+                                          observations.step), dtype=np.int64).reshape(-1)
+        rows = track_rows[index]
         missing = rows[~self._pose_filled[rows]]
         if missing.size:
             for row in np.unique(missing).tolist():
                 self._pose_rows[row] = self._pose(self.frames[row], estimate).matrix()
             self._pose_filled[missing] = True
         matrices = self._pose_rows[rows]
-        if current is not None:
-            here = np.array(frames) == current[0]
+        if current is not None and current[0] in frame_row:
+            here = rows == frame_row[current[0]]
             if here.any():
                 matrices[here] = current[1].matrix()
-        segments = np.array([track.segments_px[k] for k in observations]).reshape(-1, 4)
+        segments = track_segments[index]
         return matrices[:, :3, :3], matrices[:, :3, 3], segments
+
+    def _track_arrays(self, track: Track) -> tuple[np.ndarray, np.ndarray]:
+        """A track's pose rows (into :attr:`frames`) and segments ``(n, 4)`` as arrays.
+
+        Kept per track and extended as observations arrive (a track's observations are only
+        ever appended), so :meth:`views` indexes arrays instead of looping per observation.
+        """
+        n = len(track)
+        cached = self._track_cache.get(track.line_id)
+        if cached is None or cached[2] < n:
+            start = 0 if cached is None else cached[2]
+            rows = np.fromiter((self._frame_row[f] for f in track.frames[start:n]),
+                               dtype=np.int64, count=n - start)
+            segments = np.array(track.segments_px[start:n], dtype=float).reshape(-1, 4)
+            if cached is not None:
+                rows = np.concatenate([cached[0], rows])
+                segments = np.concatenate([cached[1], segments])
+            cached = self._track_cache[track.line_id] = (rows, segments, n)
+        return cached[0], cached[1]
 
     def _inside_image(self, segment: np.ndarray) -> bool:
         margin = self.config.max_outside_px
