@@ -604,7 +604,7 @@ class GraphBuilder:
         return matrices[:, :3, :3], matrices[:, :3, 3], segments
 
     def _track_arrays(self, track: Track) -> tuple[np.ndarray, np.ndarray]:
-        """A track's pose rows (into :attr:`frames`) and segments ``(n, 4)`` as arrays.
+        """Return a track's pose rows (into :attr:`frames`) and segments ``(n, 4)`` as arrays.
 
         Kept per track and extended as observations arrive (a track's observations are only
         ever appended), so :meth:`views` indexes arrays instead of looping per observation.
