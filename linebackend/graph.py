@@ -232,6 +232,9 @@ class GraphConfig:
     #: off, blind retries on growth — the rule cost accuracy: room 60 frames (5 % wrong
     #: associations) ATE 1.90 → 2.45 cm, room 15 frames noise-free 0.12 → 0.63 mm, larger
     #: extents of line-only lines in 9 of 20 regression cases (timing of initialisations).
+    #: Tried again on the complete-map code (2026-12-21, full suite at 1.5): regressions in
+    #: the noise-free corridor (ATE 1.1 → 3.1 cm, distance median 6.9 → 25 mm) and the room
+    #: sweep (no reprojection RMSE: no landmark) — still off.
     growth_retry_slack: float | None = None
     #: Segments farther than this outside the image (px) are skipped and counted.
     max_outside_px: float = 50.0
