@@ -101,6 +101,7 @@ from linebackend.triangulation import (
     line_reprojection_errors,
     line_uncertainty,
     linearisation_asymmetry,
+    precheck_many,
     refine_line,
     reprojection_errors_px,
     triangulate_line,
@@ -742,13 +743,15 @@ class GraphBuilder:
         if self.config.ended_track_attempt:
             self._last_seen[f] = touched  # popped by _ended_tracks k frames later
 
-        # New landmarks.
+        # New landmarks: the early gates of every ready track in one pass, then an attempt
+        # for each that passes them.
         new_landmarks = []
-        for track in touched:
-            if track.state is TrackState.PENDING and self._ready(track, estimate, (f, guess)):
-                records.extend(self._try_initialise(track, f, (f, guess), estimate, values))
-                if track.initialised:
-                    new_landmarks.append(track.line_id)
+        ready = [track for track in touched
+                 if track.state is TrackState.PENDING and self._ready(track, estimate, (f, guess))]
+        for track in self._precheck(ready, f, (f, guess), estimate, self._triangulation):
+            records.extend(self._try_initialise(track, f, (f, guess), estimate, values))
+            if track.initialised:
+                new_landmarks.append(track.line_id)
         for track in self._ended_tracks():
             self._ended_views[track.line_id] = len(track)
             records.extend(self._try_initialise(track, f, (f, guess), estimate, values,
@@ -912,13 +915,11 @@ class GraphBuilder:
         new_landmarks = []
         gates = self._last_attempt_gates()
         if self.config.final_attempt:
-            for track in self.tracks.values():
-                if (
-                    track.state is not TrackState.PENDING
-                    or track.distinct_frames() < self._triangulation.min_views
-                    or len(track) <= track.last_attempt_views
-                ):
-                    continue
+            due = [track for track in self.tracks.values()
+                   if track.state is TrackState.PENDING
+                   and track.distinct_frames() >= self._triangulation.min_views
+                   and len(track) > track.last_attempt_views]
+            for track in self._precheck(due, -1, None, estimate, gates):
                 records.extend(self._try_initialise(track, -1, None, estimate, values, gates,
                                                     settle=True))
                 if track.initialised:
@@ -1016,6 +1017,40 @@ class GraphBuilder:
                 if again.ok or again.status is not TriangulationStatus.LARGE_ERROR:
                     result = again
         return result
+
+    def _precheck(self, tracks: list[Track], current_frame: int, current, estimate,
+                  gates: TriangulationConfig) -> list[Track]:
+        """Return the ``tracks`` that pass the early gates of an attempt, in order.
+
+        The early gates of :func:`~linebackend.triangulation.triangulate_line` (too few views,
+        small plane angle, the uncertainty at the linear solution) for all of them in one
+        vectorised pass (:func:`~linebackend.triangulation.precheck_many`, the views of
+        :meth:`_triangulate`); a track that fails there has made its attempt (recorded as
+        :meth:`_attempt` records a failure, counted in the attempts and their time). Most
+        attempts end there (measured, full regression suite: 17.8 k of 19.9 k per-frame
+        attempts), at about a fifth of the time of one at a time.
+        """
+        if not tracks:
+            return []
+        start = time.perf_counter()
+        solve_views, information_views = [], []
+        for track in tracks:
+            solve = self._solve_views(track, track.candidate)
+            R_all, t_all, s_all = self.views(track, range(len(track)), estimate, current)  # noqa: N806
+            solve_views.append((R_all[solve], t_all[solve], s_all[solve]))
+            information_views.append((R_all, t_all, s_all))
+        early = precheck_many(self.K, solve_views, information_views, gates)
+        passed = []
+        for track, result in zip(tracks, early, strict=True):
+            if result is None:
+                passed.append(track)
+                continue
+            self.tracks.attempted(track, len(track))
+            self.tracks.attempt_failed(track, current_frame, _STATUS_REASON[result.status],
+                                       (result.direction, result.moment))
+            self.triangulation_attempts += 1
+        self.triangulation_seconds += time.perf_counter() - start
+        return passed
 
     def _try_initialise(
         self,

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -713,6 +714,237 @@ def triangulate_line(
     return result(TriangulationStatus.OK, d, m, angle, extent, uncertainty)
 
 
+def precheck_many(
+    K: np.ndarray,  # noqa: N803
+    solve_views: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    information_views: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    config: TriangulationConfig = TriangulationConfig(),  # noqa: B008 - frozen dataclass
+) -> list[TriangulationResult | None]:
+    """Apply the early gates of :func:`triangulate_line` (``precheck=True``) to many tracks.
+
+    Track ``i`` has the views ``solve_views[i]`` of its solve and ``information_views[i]``
+    (all its views), as :func:`triangulate_line` takes them. Per track: the result
+    :func:`triangulate_line` would return when it fails before the refinement (too few views,
+    small plane angle, degenerate linear solution, or the uncertainty at the linear solution
+    over the gates), else ``None`` (the track passes the precheck: triangulate it). The
+    uncertainties of all tracks are one vectorised pass (:func:`_line_uncertainty_many`): the
+    same arithmetic as one track at a time up to the order of sums (last-bit differences).
+    """
+    out: list[TriangulationResult | None] = [None] * len(solve_views)
+    pending: list[tuple[int, np.ndarray, np.ndarray, float, tuple]] = []
+    nan3 = np.full(3, np.nan)
+
+    def failed(n, status, d=nan3, m=nan3, angle=0.0):
+        return TriangulationResult(
+            status=status, direction=d, moment=m, inliers=np.ones(n, dtype=bool),
+            errors_px=np.full(n, np.nan), max_plane_angle_deg=angle,
+            extent_world=np.full((2, 3), np.nan), uncertainty=None)
+
+    solves = [_view_arrays(*solve) for solve in solve_views]
+    sizes = np.array([len(v[2]) for v in solves], dtype=np.int64)
+    if len(solves) == 0:
+        return out
+    # planes of every solve view in one pass (row by row: the same numbers)
+    all_planes = _backprojection_planes(
+        K, np.concatenate([v[0] for v in solves]), np.concatenate([v[1] for v in solves]),
+        np.concatenate([v[2] for v in solves]))
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    candidates = []  # (index, planes, centre, scale, angle)
+    for i, (_, centres, segments) in enumerate(solves):
+        n = len(segments)
+        if n < config.min_views:
+            out[i] = failed(n, TriangulationStatus.TOO_FEW_VIEWS)
+            continue
+        planes = all_planes[offsets[i]:offsets[i + 1]]
+        angle = max_plane_angle_deg(planes[:, :3])
+        if not np.all(np.isfinite(planes)) or angle < config.min_plane_angle_deg:
+            out[i] = failed(n, TriangulationStatus.SMALL_ANGLE, angle=angle)
+            continue
+        centre = centres.mean(axis=0)
+        scale = max(float(np.max(np.linalg.norm(centres - centre, axis=1))), 1e-3)
+        candidates.append((i, planes, centre, scale, angle))
+    for (i, _, _, _, angle), (d, m) in zip(candidates, _conditioned_lines(candidates),
+                                           strict=True):
+        if not np.all(np.isfinite(d)):
+            out[i] = failed(len(solves[i][2]), TriangulationStatus.DEGENERATE, angle=angle)
+            continue
+        pending.append((i, d, m, angle, solves[i], _view_arrays(*information_views[i])))
+    if not pending:
+        return out
+    # Which views the information uses: those of all views that fit the linear solution
+    # (worst endpoint distance within max_reprojection_px), else the solve's views.
+    info_rows = [p[5] for p in pending]
+    counts = np.array([len(v[2]) for v in info_rows])
+    group = np.repeat(np.arange(len(pending)), counts)
+    R_info = np.concatenate([v[0] for v in info_rows])  # noqa: N806
+    t_info = np.concatenate([v[1] for v in info_rows])
+    s_info = np.concatenate([v[2] for v in info_rows])
+    d_all = np.array([p[1] for p in pending])
+    m_all = np.array([p[2] for p in pending])
+    worst = _worst_many(K, R_info, t_info, s_info, d_all[group], m_all[group])
+    fits = worst <= config.max_reprojection_px
+    fitting = np.bincount(group, fits, minlength=len(pending))
+    chosen_R, chosen_t, chosen_s = [], [], []
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    for k, p in enumerate(pending):
+        if fitting[k] >= config.min_views:
+            rows = slice(starts[k], starts[k] + counts[k])
+            keep = fits[rows]
+            chosen_R.append(R_info[rows][keep])
+            chosen_t.append(t_info[rows][keep])
+            chosen_s.append(s_info[rows][keep])
+        else:
+            chosen_R.append(p[4][0])
+            chosen_t.append(p[4][1])
+            chosen_s.append(p[4][2])
+    uncertainties = _line_uncertainty_many(K, chosen_R, chosen_t, chosen_s, d_all, m_all,
+                                           config.pixel_sigma)
+    for (i, d, m, angle, solve, _), u in zip(pending, uncertainties, strict=True):
+        status = uncertainty_status(u, config)
+        if status is not TriangulationStatus.OK:
+            out[i] = failed(len(solve[2]), status, d, m, angle)
+    return out
+
+
+def _conditioned_lines(candidates) -> list[tuple[np.ndarray, np.ndarray]]:
+    """:func:`_conditioned_line` of many plane sets ``(index, planes, centre, scale, …)``.
+
+    One batched ``eigh`` of the 4×4 normal matrices; NaN lines where a line is at infinity.
+    """
+    if not candidates:
+        return []
+    counts = np.array([len(c[1]) for c in candidates])
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    planes = np.concatenate([c[1] for c in candidates])
+    centres = np.array([c[2] for c in candidates])
+    scales = np.array([c[3] for c in candidates])
+    group = np.repeat(np.arange(len(candidates)), counts)
+    conditioned = planes.copy()
+    conditioned[:, 3] = (planes[:, 3] + np.einsum("ni,ni->n", planes[:, :3], centres[group])
+                         ) / scales[group]
+    normal = np.add.reduceat(np.einsum("ni,nj->nij", conditioned, conditioned), starts, axis=0)
+    _, vecs = np.linalg.eigh(normal)
+    b, a = vecs[:, :, 0], vecs[:, :, 1]
+    d = a[:, 3:4] * b[:, :3] - b[:, 3:4] * a[:, :3]
+    norm = np.sqrt(np.einsum("ni,ni->n", d, d))
+    m_scaled = _cross(a[:, :3], b[:, :3])
+    out = []
+    for k in range(len(candidates)):
+        if norm[k] < 1e-12:
+            out.append((np.full(3, np.nan), np.full(3, np.nan)))
+            continue
+        dk = d[k] / norm[k]
+        c = _cross3(centres[k].tolist(), dk.tolist())
+        out.append((dk, scales[k] * (m_scaled[k] / norm[k]) + np.array(c)))
+    return out
+
+
+def _worst_many(K, rotations, centres, segments, d, m) -> np.ndarray:  # noqa: N803
+    """:meth:`_ReprojectionViews.worst` of rows with a line each (``d``, ``m`` per row)."""
+    v = m - _cross(centres, d)
+    m_camera = np.einsum("nji,nj->ni", rotations, v)
+    image_lines = np.linalg.solve(np.asarray(K, dtype=float).T, m_camera.T).T
+    norms = np.maximum(np.linalg.norm(image_lines[:, :2], axis=1), 1e-300)
+    s = segments
+    l0, l1, l2 = image_lines[:, 0], image_lines[:, 1], image_lines[:, 2]
+    e0 = np.abs((l0 * s[:, 0] + l1 * s[:, 1] + l2) / norms)
+    e1 = np.abs((l0 * s[:, 2] + l1 * s[:, 3] + l2) / norms)
+    return np.maximum(e0, e1)
+
+
+def _line_uncertainty_many(K, rotations, centres, segments, d, m,  # noqa: N803
+                           pixel_sigma) -> list[LineUncertainty]:
+    """:func:`_line_uncertainty` of many lines in one pass (lists of per-line view arrays)."""
+    counts = np.array([len(s) for s in segments])
+    lines = len(counts)
+    group = np.repeat(np.arange(lines), counts)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    R = np.concatenate(rotations)  # noqa: N806
+    t = np.concatenate(centres)
+    x = np.concatenate(segments)
+    origins = np.add.reduceat(t, starts, axis=0) / counts[:, None]
+    rot_u = np.empty((lines, 3, 3))
+    w = np.empty((lines, 2))
+    for k in range(lines):
+        moment = np.asarray(m[k], dtype=float) - np.array(
+            _cross3(origins[k].tolist(), np.asarray(d[k], dtype=float).tolist()))
+        rot_u[k], w[k] = _orthonormal_from_plucker_unchecked(
+            np.array(d[k], dtype=float).reshape(-1), moment.reshape(-1), 1e-6)
+    u = rot_u[group]
+    w1, w2 = w[group, 0], w[group, 1]
+    tc = t - origins[group]
+    # the errors and Jacobians of _JacobianViews, with a line per row
+    d_rows = w2[:, None] * u[:, :, 1]
+    m_rows = w1[:, None] * u[:, :, 0]
+    v = m_rows - _cross(tc, d_rows)
+    Rt = np.transpose(R, (0, 2, 1))  # noqa: N806
+    m_c = np.einsum("nij,nj->ni", Rt, v)
+    K_inv = _k_inv(K)  # noqa: N806
+    image_lines = m_c @ K_inv
+    rho = np.maximum(np.hypot(image_lines[:, 0], image_lines[:, 1]), 1e-300)
+    points = np.empty((len(x), 2, 3))
+    points[:, 0, :2] = x[:, :2]
+    points[:, 1, :2] = x[:, 2:]
+    points[:, :, 2] = 1.0
+    e = np.einsum("nki,ni->nk", points, image_lines) / rho[:, None]
+    de_dl = points.copy()
+    de_dl[:, :, :2] -= e[:, :, None] * (image_lines[:, None, :2] / rho[:, None, None])
+    de_dl /= rho[:, None, None]
+    de_dmc = de_dl @ K_inv.T
+    skew_t = np.zeros((len(tc), 3, 3))
+    skew_t[:, 0, 1], skew_t[:, 0, 2], skew_t[:, 1, 2] = -tc[:, 2], tc[:, 1], -tc[:, 0]
+    skew_t -= np.transpose(skew_t, (0, 2, 1))
+    dmc_dd = -Rt @ skew_t
+    jac_dm = np.zeros((len(x), 6, 4))
+    jac_dm[:, :3, 0] = w2[:, None] * u[:, :, 2]
+    jac_dm[:, :3, 2] = -w2[:, None] * u[:, :, 0]
+    jac_dm[:, :3, 3] = w1[:, None] * u[:, :, 1]
+    jac_dm[:, 3:, 1] = -w1[:, None] * u[:, :, 2]
+    jac_dm[:, 3:, 2] = w1[:, None] * u[:, :, 1]
+    jac_dm[:, 3:, 3] = -w2[:, None] * u[:, :, 0]
+    dmc_dtangent = dmc_dd @ jac_dm[:, :3] + Rt @ jac_dm[:, 3:]
+    jac = de_dmc @ dmc_dtangent  # (n, 2, 4)
+    information = np.add.reduceat(np.einsum("nki,nkj->nij", jac, jac), starts,
+                                  axis=0) / pixel_sigma**2
+    return _uncertainties_of_information(information, w)
+
+
+def _uncertainties_of_information(information: np.ndarray, w: np.ndarray) -> list[LineUncertainty]:
+    """:func:`_uncertainty_of_information` of a stack ``(L, 4, 4)``, batched where it can be."""
+    try:
+        covariance = np.linalg.inv(information)
+    except np.linalg.LinAlgError:  # a singular one: each on its own
+        return [_uncertainty_of_information(i, wk) for i, wk in zip(information, w, strict=True)]
+    usable = np.isfinite(covariance).all(axis=(1, 2)) & ~(
+        np.diagonal(covariance, axis1=1, axis2=2) < 0).any(axis=1)
+    eigenvalues = np.linalg.eigvalsh(information)
+    w1, w2 = w[:, 0], w[:, 1]
+    a, b = -w1 / w2, 1.0 / w2**2
+    c = covariance
+    p10 = (b * c[:, 3, 1]) * a
+    blocks = np.empty((len(c), 2, 2, 2))
+    blocks[:, 0, 0, 0], blocks[:, 0, 0, 1] = c[:, 0, 0], c[:, 2, 0]
+    blocks[:, 0, 1, 0], blocks[:, 0, 1, 1] = c[:, 2, 0], c[:, 2, 2]
+    blocks[:, 1, 0, 0], blocks[:, 1, 0, 1] = (a * c[:, 1, 1]) * a, p10
+    blocks[:, 1, 1, 0], blocks[:, 1, 1, 1] = p10, (b * c[:, 3, 3]) * b
+    with np.errstate(invalid="ignore"):
+        largest = np.linalg.eigvalsh(np.where(usable[:, None, None, None], blocks, 0.0))[..., -1]
+    out = []
+    for k in range(len(c)):
+        if not usable[k]:
+            out.append(LineUncertainty(np.full((4, 4), np.inf), math.inf, math.inf, math.nan))
+            continue
+        ev = eigenvalues[k]
+        out.append(LineUncertainty(
+            covariance=covariance[k],
+            direction_sigma_deg=math.degrees(math.sqrt(max(float(largest[k, 0]), 0.0))),
+            position_sigma_m=math.sqrt(max(float(largest[k, 1]), 0.0)),
+            distance_m=abs(float(w1[k]) / float(w2[k])),
+            information_condition=float(ev[-1] / ev[0]) if ev[0] > 0 else math.inf,
+        ))
+    return out
+
+
 #: Condition number of a line's 4×4 information above which it is singular (degenerate).
 MAX_INFORMATION_CONDITION = 1e12
 
@@ -783,6 +1015,11 @@ def _line_uncertainty(K, rotations, centres, segments, d, m, pixel_sigma):  # no
     views = _JacobianViews(K, rotations, centres - origin, segments)
     jac = views.jacobian(*views.errors(rot_u, w)).reshape(-1, 4)
     information = jac.T @ jac / pixel_sigma**2
+    return _uncertainty_of_information(information, w)
+
+
+def _uncertainty_of_information(information: np.ndarray, w: np.ndarray) -> LineUncertainty:
+    """Return the :class:`LineUncertainty` of a 4×4 information at the line (w1, w2) = ``w``."""
     try:
         covariance = np.linalg.inv(information)
     except np.linalg.LinAlgError:
