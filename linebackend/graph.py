@@ -99,6 +99,7 @@ from linebackend.triangulation import (
     TriangulationStatus,
     consensus_inliers,
     line_reprojection_errors,
+    line_uncertainties,
     line_uncertainty,
     linearisation_asymmetry,
     precheck_many,
@@ -106,6 +107,7 @@ from linebackend.triangulation import (
     reprojection_errors_px,
     triangulate_line,
     uncertainty_status,
+    worst_endpoint_distances,
 )
 from linebackend.types import UNASSOCIATED_TRACK_ID, Frame, SegmentLogHeader
 
@@ -746,8 +748,8 @@ class GraphBuilder:
         # New landmarks: the early gates of every ready track in one pass, then an attempt
         # for each that passes them.
         new_landmarks = []
-        ready = [track for track in touched
-                 if track.state is TrackState.PENDING and self._ready(track, estimate, (f, guess))]
+        ready = self._ready_many([track for track in touched
+                                  if track.state is TrackState.PENDING], estimate, (f, guess))
         for track in self._precheck(ready, f, (f, guess), estimate, self._triangulation):
             records.extend(self._try_initialise(track, f, (f, guess), estimate, values))
             if track.initialised:
@@ -836,43 +838,94 @@ class GraphBuilder:
         :attr:`GraphConfig.information_retry_margin` — a revisit that adds parallax — checked
         (no solve) each time it grew by :attr:`GraphConfig.information_check_growth`.
         """
+        return bool(self._ready_many([track], estimate, current))
+
+    def _ready_many(self, tracks: list[Track], estimate, current) -> list[Track]:
+        """Return the ``tracks`` that should be tried now (:meth:`_ready`), in order.
+
+        The information checks of all of them at their candidate lines are one vectorised
+        pass (the same arithmetic as one at a time up to the order of sums).
+        """
+        verdicts: list[bool | None] = []
+        checks: list[tuple[int, Track, bool]] = []
+        for track in tracks:
+            verdict, grown = self._ready_without_check(track)
+            if verdict is None:
+                checks.append((len(verdicts), track, grown))
+            verdicts.append(verdict)
+        if checks:
+            start = time.perf_counter()
+            try:
+                for (index, _, _), passes in zip(
+                        checks, self._information_passes_many(checks, estimate, current),
+                        strict=True):
+                    verdicts[index] = passes
+            finally:
+                self.retry_check_seconds += time.perf_counter() - start
+        return [track for track, verdict in zip(tracks, verdicts, strict=True) if verdict]
+
+    def _ready_without_check(self, track: Track) -> tuple[bool | None, bool]:
+        """:meth:`_ready` without its information check: (verdict or None = check, grown)."""
         n = len(track)
         if track.distinct_frames() < self._triangulation.min_views:
-            return False
+            return False, False
         last = track.last_attempt_views
         if last == 0:
-            return True
+            return True, False
         grown = n >= last + max(1, math.ceil(self.config.retry_growth * last))
         determined = self.config.growth_retry_slack is not None and (
             track.candidate is not None
             and track.reason in (TrackReason.UNCERTAIN, TrackReason.DEGENERATE))
         if grown and (not determined or n >= 2 * last):
-            return True
+            return True, grown
         if track.candidate is None:
-            return False
+            return False, grown
         step = max(2, math.ceil(self.config.information_check_growth * track.last_check_views))
         if n < track.last_check_views + step:
-            return False
-        start = time.perf_counter()
-        try:
-            return self._information_passes(track, n, grown, estimate, current)
-        finally:
-            self.retry_check_seconds += time.perf_counter() - start
+            return False, grown
+        return None, grown
 
-    def _information_passes(self, track: Track, n: int, grown: bool, estimate, current) -> bool:
-        """Whether the predicted uncertainty of all views at the candidate passes (see _ready)."""
-        self.tracks.checked(track, n)
-        R, t, segments = self.views(track, range(n), estimate, current)  # noqa: N806
-        d, m = track.candidate
-        fits = np.abs(reprojection_errors_px(self.K, R, t, segments, d, m)).max(axis=1)
-        fits = fits <= self._triangulation.max_reprojection_px
-        if int(fits.sum()) < self._triangulation.min_views:
-            return False
-        u = line_uncertainty(self.K, R[fits], t[fits], segments[fits], d, m,
-                             self._triangulation.pixel_sigma)
-        if uncertainty_status(u, self._retry_gates) is TriangulationStatus.OK:
-            return True
-        return grown and uncertainty_status(u, self._growth_gates) is TriangulationStatus.OK
+    def _information_passes_many(self, checks, estimate, current) -> list[bool]:
+        """Whether each track's predicted uncertainty of all views at its candidate passes.
+
+        ``checks`` are ``(index, track, grown)``; per track as :meth:`_ready` describes: the
+        views that fit the candidate (within ``max_reprojection_px``), their uncertainty at it
+        against the retry gates, or — when the track grew — the growth gates.
+        """
+        gates = self._triangulation
+        rows = []
+        for _, track, _ in checks:
+            n = len(track)
+            self.tracks.checked(track, n)
+            R, t, segments = self.views(track, range(n), estimate, current)  # noqa: N806
+            rows.append((R, t, segments, *track.candidate))
+        counts = np.array([len(r[2]) for r in rows])
+        group = np.repeat(np.arange(len(rows)), counts)
+        d = np.array([r[3] for r in rows], dtype=float)
+        m = np.array([r[4] for r in rows], dtype=float)
+        fits = worst_endpoint_distances(
+            self.K, np.concatenate([r[0] for r in rows]), np.concatenate([r[1] for r in rows]),
+            np.concatenate([r[2] for r in rows]), d[group], m[group],
+        ) <= gates.max_reprojection_px
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        out = [False] * len(rows)
+        chosen, which = [], []
+        for k, (R, t, segments, _, _) in enumerate(rows):  # noqa: N806
+            keep = fits[starts[k]:starts[k] + counts[k]]
+            if int(keep.sum()) >= gates.min_views:
+                chosen.append((R[keep], t[keep], segments[keep]))
+                which.append(k)
+        if not chosen:
+            return out
+        uncertainties = line_uncertainties(
+            self.K, [c[0] for c in chosen], [c[1] for c in chosen], [c[2] for c in chosen],
+            d[which], m[which], gates.pixel_sigma)
+        for k, u in zip(which, uncertainties, strict=True):
+            grown = checks[k][2]
+            out[k] = (uncertainty_status(u, self._retry_gates) is TriangulationStatus.OK
+                      or (grown and uncertainty_status(u, self._growth_gates)
+                          is TriangulationStatus.OK))
+        return out
 
     def _ended_tracks(self) -> list[Track]:
         """Return the pending tracks that ended now (opt-in), to be tried once more.

@@ -727,7 +727,7 @@ def precheck_many(
     :func:`triangulate_line` would return when it fails before the refinement (too few views,
     small plane angle, degenerate linear solution, or the uncertainty at the linear solution
     over the gates), else ``None`` (the track passes the precheck: triangulate it). The
-    uncertainties of all tracks are one vectorised pass (:func:`_line_uncertainty_many`): the
+    uncertainties of all tracks are one vectorised pass (:func:`line_uncertainties`): the
     same arithmetic as one track at a time up to the order of sums (last-bit differences).
     """
     out: list[TriangulationResult | None] = [None] * len(solve_views)
@@ -781,7 +781,7 @@ def precheck_many(
     s_info = np.concatenate([v[2] for v in info_rows])
     d_all = np.array([p[1] for p in pending])
     m_all = np.array([p[2] for p in pending])
-    worst = _worst_many(K, R_info, t_info, s_info, d_all[group], m_all[group])
+    worst = worst_endpoint_distances(K, R_info, t_info, s_info, d_all[group], m_all[group])
     fits = worst <= config.max_reprojection_px
     fitting = np.bincount(group, fits, minlength=len(pending))
     chosen_R, chosen_t, chosen_s = [], [], []
@@ -797,8 +797,8 @@ def precheck_many(
             chosen_R.append(p[4][0])
             chosen_t.append(p[4][1])
             chosen_s.append(p[4][2])
-    uncertainties = _line_uncertainty_many(K, chosen_R, chosen_t, chosen_s, d_all, m_all,
-                                           config.pixel_sigma)
+    uncertainties = line_uncertainties(K, chosen_R, chosen_t, chosen_s, d_all, m_all,
+                                       config.pixel_sigma)
     for (i, d, m, angle, solve, _), u in zip(pending, uncertainties, strict=True):
         status = uncertainty_status(u, config)
         if status is not TriangulationStatus.OK:
@@ -839,8 +839,12 @@ def _conditioned_lines(candidates) -> list[tuple[np.ndarray, np.ndarray]]:
     return out
 
 
-def _worst_many(K, rotations, centres, segments, d, m) -> np.ndarray:  # noqa: N803
-    """:meth:`_ReprojectionViews.worst` of rows with a line each (``d``, ``m`` per row)."""
+def worst_endpoint_distances(K, rotations, centres, segments, d, m) -> np.ndarray:  # noqa: N803
+    """Each row's worst endpoint distance (px) to its own line (``d``, ``m`` per row).
+
+    Row-aligned ``(n, 3, 3)`` rotations ``world_R_camera``, ``(n, 3)`` centres, ``(n, 4)``
+    segments and ``(n, 3)`` lines: :meth:`_ReprojectionViews.worst` with a line per row.
+    """
     v = m - _cross(centres, d)
     m_camera = np.einsum("nji,nj->ni", rotations, v)
     image_lines = np.linalg.solve(np.asarray(K, dtype=float).T, m_camera.T).T
@@ -852,9 +856,14 @@ def _worst_many(K, rotations, centres, segments, d, m) -> np.ndarray:  # noqa: N
     return np.maximum(e0, e1)
 
 
-def _line_uncertainty_many(K, rotations, centres, segments, d, m,  # noqa: N803
-                           pixel_sigma) -> list[LineUncertainty]:
-    """:func:`_line_uncertainty` of many lines in one pass (lists of per-line view arrays)."""
+def line_uncertainties(K, rotations, centres, segments, d, m,  # noqa: N803
+                       pixel_sigma) -> list[LineUncertainty]:
+    """:func:`line_uncertainty` of many lines in one pass.
+
+    ``rotations``, ``centres``, ``segments``: per line its views' arrays (as
+    :func:`line_uncertainty` takes them); ``d``, ``m`` ``(L, 3)`` the lines. The same
+    arithmetic as one line at a time up to the order of sums.
+    """
     counts = np.array([len(s) for s in segments])
     lines = len(counts)
     group = np.repeat(np.arange(lines), counts)

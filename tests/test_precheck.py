@@ -20,7 +20,7 @@ from linebackend.triangulation import (  # noqa: PLC2701 - the batched helpers
     TriangulationConfig,
     TriangulationStatus,
     _line_uncertainty,
-    _line_uncertainty_many,
+    line_uncertainties,
     precheck_many,
     triangulate_line,
 )
@@ -102,7 +102,7 @@ def test_batched_uncertainty_equals_one_line_at_a_time(attempts):
         s.append(np.asarray(s_all))
         d.append(result.direction)
         m.append(result.moment)
-    many = _line_uncertainty_many(chosen[0][0], R, t, s, np.array(d), np.array(m), 1.0)
+    many = line_uncertainties(chosen[0][0], R, t, s, np.array(d), np.array(m), 1.0)
     for k, u in enumerate(many):
         one = _line_uncertainty(chosen[0][0], R[k], t[k], s[k], d[k], m[k], 1.0)
         for name in ("direction_sigma_deg", "position_sigma_m", "distance_m"):
