@@ -78,7 +78,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from linebackend.errors import InputWarning
+from linebackend.errors import InputError, InputWarning
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.factors.line_prior import line_prior_factor
 from linebackend.factors.line_reprojection import LineReprojectionBatch, _GrowingArray
@@ -698,6 +698,8 @@ class GraphBuilder:
         """
         values = gtsam.Values()
         f = int(frame.frame)
+        if f in self._frame_row:
+            raise InputError(f"frame {f} repeated (frames must come in strictly increasing order)")
         records, guess, dead_reckoned = self._motion_factors(frame, estimate)
         values.insert(pose_key(f), guess)
         self._frame_row[f] = len(self.frames)

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
+import pytest
 
 from linebackend.datasets.synthetic import ObservationConfig, simulate
+from linebackend.errors import InputError
 from linebackend.factors.keys import pose_key
 from linebackend.graph import GraphBuilder
 from linebackend.isam import IsamRunner
@@ -80,3 +82,11 @@ def test_views_override_the_current_frame_and_keep_other_reads():
     assert _check(builder, estimate, rng, current=(last, moved)) > 0
     # the override is not remembered: a read without it gives the estimate's pose again
     assert _check(builder, estimate, rng) > 0
+
+
+def test_a_repeated_frame_is_a_clear_error():
+    log = simulate("room", frames=3, seed=0, config=ObservationConfig())
+    builder = GraphBuilder(log.header)
+    builder.add_frame(log.frames[0])
+    with pytest.raises(InputError, match="frame 0 repeated"):
+        builder.add_frame(log.frames[0])
