@@ -926,7 +926,8 @@ def _uncertainties_of_information(information: np.ndarray, w: np.ndarray) -> lis
         return [_uncertainty_of_information(i, wk) for i, wk in zip(information, w, strict=True)]
     usable = np.isfinite(covariance).all(axis=(1, 2)) & ~(
         np.diagonal(covariance, axis1=1, axis2=2) < 0).any(axis=1)
-    eigenvalues = np.linalg.eigvalsh(information)
+    # (the unusable ones, e.g. NaN, are never decomposed: LAPACK may fail on them)
+    eigenvalues = np.linalg.eigvalsh(np.where(usable[:, None, None], information, np.eye(4)))
     w1, w2 = w[:, 0], w[:, 1]
     a, b = -w1 / w2, 1.0 / w2**2
     c = covariance

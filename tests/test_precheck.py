@@ -138,3 +138,38 @@ def test_named_degenerate_cases_in_one_batch():
     assert out[2].status is reference[2].status
     assert out[2].status in (TriangulationStatus.SMALL_ANGLE, TriangulationStatus.DEGENERATE)
     assert precheck_many(K, [], [], TriangulationConfig()) == []
+
+
+def test_batched_uncertainty_of_singular_and_nan_lines_equals_one_at_a_time():
+    """A line seen from one camera only (singular information), one with a NaN segment and a
+    well-seen one, in one batch: each as ``line_uncertainty`` alone says (inf, NaN-free)."""
+    from linebackend.triangulation import line_uncertainty
+
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])  # noqa: N806
+    p, q = np.array([-1.0, 0.0, 5.0]), np.array([1.0, 0.5, 5.5])
+    d = (q - p) / np.linalg.norm(q - p)
+    m = np.cross(p, d)
+
+    def views(centres):
+        R = np.repeat(np.eye(3)[None], len(centres), axis=0)  # noqa: N806
+        t = np.asarray(centres, dtype=float)
+        s = []
+        for c in t:
+            a, b = K @ (p - c), K @ (q - c)
+            s.append([a[0] / a[2], a[1] / a[2], b[0] / b[2], b[1] / b[2]])
+        return R, t, np.array(s)
+
+    good = views([[x, 0.3 * abs(x), 0.5 * x] for x in np.linspace(-3, 3, 12)])
+    one_camera = views([[0.2, 0.1, 0.0]] * 5)
+    with_nan = views([[x, 0.0, 0.0] for x in np.linspace(-1, 1, 6)])
+    with_nan[2][3, 1] = np.nan
+    cases = [good, one_camera, with_nan]
+    many = line_uncertainties(K, [c[0] for c in cases], [c[1] for c in cases],
+                              [c[2] for c in cases], np.array([d] * 3), np.array([m] * 3), 1.0)
+    for u, c in zip(many, cases, strict=True):
+        one = line_uncertainty(K, *c, d, m, 1.0)
+        for name in ("direction_sigma_deg", "position_sigma_m"):
+            a, b = getattr(u, name), getattr(one, name)
+            assert (a == b) or np.isclose(a, b, rtol=1e-7), (name, a, b)
+    assert np.isfinite(many[0].direction_sigma_deg)
+    assert many[2].direction_sigma_deg == np.inf
