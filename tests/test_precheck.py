@@ -112,24 +112,31 @@ def test_batched_uncertainty_equals_one_line_at_a_time(attempts):
                                    atol=1e-12 * np.abs(one.covariance).max())
 
 
+#: A camera and one true line (p, q) for the named cases: cameras looking along +z, identity
+#: rotation (world_R_camera = I), exact segments.
+_K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+_P, _Q = np.array([-1.0, 0.0, 5.0]), np.array([1.0, 0.5, 5.5])
+
+
+def _exact_views(world_t_camera):
+    """Rotations, centres and exact segments of the line (_P, _Q) seen from these centres."""
+    world_R_camera = np.repeat(np.eye(3)[None], len(world_t_camera), axis=0)  # noqa: N806
+    centres = np.asarray(world_t_camera, dtype=float)
+    segments = []
+    for c in centres:
+        a, b = _K @ (_P - c), _K @ (_Q - c)
+        segments.append([a[0] / a[2], a[1] / a[2], b[0] / b[2], b[1] / b[2]])
+    return world_R_camera, centres, np.array(segments)
+
+
 def test_named_degenerate_cases_in_one_batch():
     """Too few views, parallel planes (motion along the line) and a good track, together."""
-    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])  # noqa: N806
-    p, q = np.array([-1.0, 0.0, 5.0]), np.array([1.0, 0.5, 5.5])
+    K, p, q = _K, _P, _Q  # noqa: N806
 
-    def views(centres):
-        R = np.repeat(np.eye(3)[None], len(centres), axis=0)  # noqa: N806
-        t = np.asarray(centres, dtype=float)
-        s = []
-        for c in t:
-            a, b = K @ (p - c), K @ (q - c)
-            s.append([a[0] / a[2], a[1] / a[2], b[0] / b[2], b[1] / b[2]])
-        return R, t, np.array(s)
-
-    good = views([[x, 0.3 * abs(x), 0.5 * x] for x in np.linspace(-3, 3, 12)])
-    few = views([[0.0, 0, 0], [0.5, 0, 0]])
+    good = _exact_views([[x, 0.3 * abs(x), 0.5 * x] for x in np.linspace(-3, 3, 12)])
+    few = _exact_views([[0.0, 0, 0], [0.5, 0, 0]])
     along = (q - p) / np.linalg.norm(q - p)
-    parallel = views([p - 4.0 * along + k * 0.2 * along for k in range(6)])
+    parallel = _exact_views([p - 4.0 * along + k * 0.2 * along for k in range(6)])
     cases = [good, few, parallel]
     out = precheck_many(K, cases, cases, TriangulationConfig())
     reference = [triangulate_line(K, *c, TriangulationConfig(), information_views=c) for c in cases]
@@ -145,23 +152,13 @@ def test_batched_uncertainty_of_singular_and_nan_lines_equals_one_at_a_time():
     well-seen one, in one batch: each as ``line_uncertainty`` alone says (inf, NaN-free)."""
     from linebackend.triangulation import line_uncertainty
 
-    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])  # noqa: N806
-    p, q = np.array([-1.0, 0.0, 5.0]), np.array([1.0, 0.5, 5.5])
+    K, p, q = _K, _P, _Q  # noqa: N806
     d = (q - p) / np.linalg.norm(q - p)
     m = np.cross(p, d)
 
-    def views(centres):
-        R = np.repeat(np.eye(3)[None], len(centres), axis=0)  # noqa: N806
-        t = np.asarray(centres, dtype=float)
-        s = []
-        for c in t:
-            a, b = K @ (p - c), K @ (q - c)
-            s.append([a[0] / a[2], a[1] / a[2], b[0] / b[2], b[1] / b[2]])
-        return R, t, np.array(s)
-
-    good = views([[x, 0.3 * abs(x), 0.5 * x] for x in np.linspace(-3, 3, 12)])
-    one_camera = views([[0.2, 0.1, 0.0]] * 5)
-    with_nan = views([[x, 0.0, 0.0] for x in np.linspace(-1, 1, 6)])
+    good = _exact_views([[x, 0.3 * abs(x), 0.5 * x] for x in np.linspace(-3, 3, 12)])
+    one_camera = _exact_views([[0.2, 0.1, 0.0]] * 5)
+    with_nan = _exact_views([[x, 0.0, 0.0] for x in np.linspace(-1, 1, 6)])
     with_nan[2][3, 1] = np.nan
     cases = [good, one_camera, with_nan]
     many = line_uncertainties(K, [c[0] for c in cases], [c[1] for c in cases],
