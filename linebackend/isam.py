@@ -132,6 +132,11 @@ class IsamConfig:
     #: and without them :meth:`finish` rebuilds no ISAM2.
     final_gauss_newton_steps: int | None = None
     final_diagonal_damping: bool = True
+    #: Undamped Gauss–Newton steps at the end of :meth:`IsamRunner.finish`, each followed by
+    #: every landmark refined alone at the new poses (:meth:`IsamRunner._pose_steps`; 0: none).
+    #: Not on a log weighted with the tiny σ floor (σ = 0), which has
+    #: ``final_gauss_newton_steps``.
+    final_pose_steps: int = 2
     #: Trust region per landmark in the final LM: a line's step is shortened to this norm of
     #: its tangent (θ, φ) in rad (``None``: off). One badly conditioned line's overlong step
     #: otherwise fails the model test of the whole step and raises the one λ of every
@@ -156,6 +161,18 @@ class IsamConfig:
     #: χ² < 9.21 at the final estimate), 5 rounds 0.78 %; estimable coverage 99.5 → 100 %,
     #: ATE 1.87 → 1.58 cm, line distance 1.80 → 1.36 cm; CPU 143 → 187 s.
     final_gate_rounds: int = 5
+    #: A gate round after the second that changed at most this fraction of the active line
+    #: observations (removed or readmitted) and added or moved no landmark is converged
+    #: locally: the landmarks whose observations changed are refined alone at the converged
+    #: poses (:meth:`GraphBuilder.refine_landmarks_at_poses`, the graph's cost never rises)
+    #: instead of another whole-graph LM; the gate then runs again as after any round, and
+    #: the poses follow in the pose steps at the end (``final_pose_steps``). ``None``: every
+    #: round is a whole-graph LM. Not on a log weighted with the tiny σ floor (σ = 0), whose
+    #: stiff final LM converges the poses too (see ``final_line_refine_step``). Measured,
+    #: growing warehouse 2000 frames: the last three rounds changed 26, 3 and 2 of 56 k
+    #: observations and took 12.6 of the final convergence's 30.8 s (docs/backend.md,
+    #: "Local gate rounds").
+    final_local_round_fraction: float | None = 1e-3
     outlier_gate: bool = True
     #: ``None``: QR for a log weighted with the tiny σ floor (σ = 0: Cholesky measured to
     #: report indeterminant systems on the stiff normal equations), else Cholesky (faster).
@@ -327,6 +344,10 @@ class IsamRunner:
         self.finish_seconds = 0.0
         #: Gauss–Newton steps (full relinearisations) run by :meth:`finish`.
         self.final_iterations = 0
+        #: Steps of :meth:`_pose_steps` kept.
+        self.pose_steps_taken = 0
+        #: Rounds of :meth:`finish` converged locally (``final_local_round_fraction``).
+        self.local_rounds = 0
 
     @property
     def estimate(self) -> gtsam.Values:
@@ -426,11 +447,16 @@ class IsamRunner:
             # the robust kernel bounds their pull, the strict gate decides after convergence.
             self._readmit_fitting(self.online_outlier_chi2)
             self._readmit_queued()
+        local: list[int] | None = None  # the landmarks of a local round (None: whole graph)
         for round_index in range(self.config.final_gate_rounds + 1):
-            self._converge()
+            if local is None:
+                self._converge()
+            else:
+                self._converge_locally(local)
             if round_index == self.config.final_gate_rounds:
                 break
             removed, readmitted = self.outliers_removed, self.readmitted
+            before = self.builder.active_line_records()
             if self.config.outlier_gate:
                 self._gate(None, readmit=True, threshold=self.config.outlier_chi2)
                 self._readmit_queued()
@@ -442,6 +468,14 @@ class IsamRunner:
             added = (round_index == 0 and self._initialise_remaining()) or added
             if not added and self.outliers_removed == removed and self.readmitted == readmitted:
                 break
+            local = None if added or round_index == 0 else self._local_round_lines(before)
+        if not self._stiff and self.config.final_pose_steps > 0:
+            graph = self._active_graph()
+            values = values_subset(self.estimate, graph.keyVector())
+            stepped = self._pose_steps(graph, values, self._graph_error_function()(values))
+            if stepped is not values:
+                self.estimate = stepped
+                self._isam_at_estimate = False
 
     def hand_over(self) -> gtsam.Values:
         """End the online pass for a batch refinement instead of :meth:`finish`; the estimate.
@@ -543,6 +577,76 @@ class IsamRunner:
                 break
         self._rebuild_recovering(self.estimate)
         self._isam_at_estimate = True
+
+    def _pose_steps(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                    cost: float) -> gtsam.Values:
+        """Undamped Gauss–Newton steps, each followed by every landmark refined alone.
+
+        LM's damping crawls along directions the data determine weakly — the scale of the
+        map, fixed by the odometry alone — and stops there by its tolerances; an undamped
+        step goes to the quadratic model's optimum along them at once, but overshoots on
+        weakly constrained lines (alone, it raised the cost). So the step is taken for the
+        poses and the lines (each line's part bounded as in LM), then every landmark is
+        refined alone at the new poses (:meth:`GraphBuilder.refine_landmarks_at_poses`), and
+        the step is kept when the cost went down; at most ``final_pose_steps`` steps, stopping
+        once one gains less than the absolute tolerance. Measured (docs/backend.md, "Gauss–
+        Newton pose steps after LM"), growing warehouse 2000 frames: ATE 7.1 → 1.2 cm.
+        """
+        error_of = self._graph_error_function()
+        builder = self.builder
+        for _ in range(self.config.final_pose_steps):
+            with builder.batch.frozen(values):
+                linear = graph.linearize(values)
+            try:
+                delta = linear.optimize()
+            except RuntimeError as exc:
+                if not is_indeterminant(exc):
+                    raise
+                break
+            candidate = values.retract(self._bound_line_steps(delta))
+            for line_id, (U, W) in builder.refine_landmarks_at_poses(  # noqa: N806
+                    candidate, builder.landmarks()).items():
+                candidate.update(line_u_key(line_id), U)
+                candidate.update(line_w_key(line_id), W)
+            new_cost = error_of(candidate)
+            if not new_cost < cost:
+                break
+            gain = cost - new_cost
+            values, cost = candidate, new_cost
+            self.pose_steps_taken += 1
+            if gain <= self._absolute_tol():
+                break
+        return values
+
+    def _local_round_lines(self, before: np.ndarray) -> list[int] | None:
+        """Return the landmarks of a local round after a gate (see ``final_local_round_fraction``).
+
+        ``before``: the active line records before the gate. ``None`` (a whole-graph round)
+        when the gate changed more than the fraction of them, on a log weighted with the tiny
+        σ floor, or when local rounds are off.
+        """
+        fraction = self.config.final_local_round_fraction
+        if fraction is None or self._stiff:
+            return None
+        after = self.builder.active_line_records()
+        changed = np.setxor1d(before, after, assume_unique=True)
+        if len(changed) > fraction * max(len(before), 1):
+            return None
+        lines = set(self.builder.landmarks())
+        return sorted(j for j in set(self.builder.record_line_ids(changed).tolist()) if j in lines)
+
+    def _converge_locally(self, line_ids: list[int]) -> None:
+        """Refine ``line_ids`` alone at the estimate's poses (a local round of :meth:`finish`)."""
+        self.local_rounds += 1
+        refined = self.builder.refine_landmarks_at_poses(self.estimate, line_ids)
+        if not refined:
+            return
+        estimate = gtsam.Values(self.estimate)
+        for line_id, (U, W) in refined.items():  # noqa: N806
+            estimate.update(line_u_key(line_id), U)
+            estimate.update(line_w_key(line_id), W)
+        self.estimate = estimate
+        self._isam_at_estimate = False
 
     def _absolute_tol(self) -> float:
         """``final_absolute_tol`` in the cost's own units.

@@ -1,0 +1,147 @@
+"""The end of :meth:`IsamRunner.finish`: Gauss–Newton pose steps and local gate rounds.
+
+Each against an independent reference: the pose steps against the optimum Levenberg–Marquardt
+reached from the unperturbed estimate (a scale perturbation is what LM's damping crawls along);
+a local round's landmarks against the observations whose state the gate changed, read off the
+tracks before and after, and its end against a tightly converged whole-graph LM.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import gtsam
+import numpy as np
+import pytest
+
+from linebackend.datasets.synthetic import ObservationConfig, simulate
+from linebackend.factors.keys import pose_key
+from linebackend.graph import GraphBuilder
+from linebackend.isam import IsamConfig, IsamRunner
+from linebackend.levenberg_marquardt import LMParams, levenberg_marquardt
+from linebackend.tracks import ObservationState
+
+
+@pytest.fixture(scope="module")
+def log():
+    return simulate("warehouse", frames=120, seed=2, config=ObservationConfig(outlier_rate=0.1))
+
+
+def _run(log, config: IsamConfig) -> tuple[GraphBuilder, IsamRunner]:
+    builder = GraphBuilder(log.header)
+    runner = IsamRunner(builder, config)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for frame in log.frames:
+            runner.step(frame)
+        runner.finish()
+    return builder, runner
+
+
+def _scaled(builder: GraphBuilder, values: gtsam.Values, scale: float) -> gtsam.Values:
+    """``values`` with the whole map scaled by ``scale`` about the first camera's centre."""
+    out = gtsam.Values(values)
+    centre = np.asarray(values.atPose3(pose_key(builder.frames[0])).translation())
+    for frame in builder.frames:
+        pose = values.atPose3(pose_key(frame))
+        t = centre + scale * (np.asarray(pose.translation()) - centre)
+        out.update(pose_key(frame), gtsam.Pose3(pose.rotation(), t))
+    for line_id in builder.landmarks():
+        d, m = builder.line_from_values(line_id, values)
+        # a point p of the line goes to c + s (p − c): m' = c × d + s (m − c × d)
+        c_x_d = np.cross(centre, d)
+        builder.update_line(out, line_id, d, c_x_d + scale * (m - c_x_d))
+    return out
+
+
+def _positions(builder: GraphBuilder, values: gtsam.Values) -> np.ndarray:
+    return np.array([values.atPose3(pose_key(f)).translation() for f in builder.frames])
+
+
+def test_pose_steps_undo_a_scale_error_lm_would_crawl_along(log):
+    builder, runner = _run(log, IsamConfig(final_pose_steps=0, final_local_round_fraction=None))
+    graph = runner._active_graph()
+    error_of = builder.graph_error_function()
+    optimum = runner.estimate
+    cost = error_of(optimum)
+    perturbed = _scaled(builder, optimum, 1.05)
+    perturbed_cost = error_of(perturbed)
+    assert perturbed_cost > cost + 10.0  # the perturbation is not within the tolerance
+
+    stepper = IsamRunner(builder, IsamConfig(final_pose_steps=3))
+    stepped = stepper._pose_steps(graph, perturbed, perturbed_cost)
+    assert stepper.pose_steps_taken >= 1
+    assert error_of(stepped) <= cost + stepper._absolute_tol()
+    shift = np.abs(_positions(builder, perturbed) - _positions(builder, optimum)).max()
+    left = np.abs(_positions(builder, stepped) - _positions(builder, optimum)).max()
+    assert left < 0.05 * shift
+
+    # the same budget of damped LM iterations leaves much more of the error
+    lm = levenberg_marquardt(graph, perturbed, LMParams(max_iterations=stepper.pose_steps_taken,
+                                                        diagonal_damping=True,
+                                                        lambda_schedule="nielsen"),
+                             frozen=builder.batch.frozen)
+    assert np.abs(_positions(builder, lm.values) - _positions(builder, optimum)).max() > 2 * left
+
+
+def test_pose_steps_are_not_taken_when_they_raise_the_cost(log):
+    builder, runner = _run(log, IsamConfig(final_pose_steps=0, final_local_round_fraction=None))
+    graph = runner._active_graph()
+    optimum = runner.estimate
+    stepper = IsamRunner(builder, IsamConfig(final_pose_steps=2))
+    # told that the cost is already lower than any step can reach: nothing is taken
+    assert stepper._pose_steps(graph, optimum, -1.0) is optimum
+    assert stepper.pose_steps_taken == 0
+
+
+def test_local_rounds_refine_exactly_the_landmarks_the_gate_changed(log, monkeypatch):
+    seen: list[tuple[set[int], list[int]]] = []
+    states: dict[int, tuple] = {}
+    original_gate = IsamRunner._gate
+    original_local = IsamRunner._converge_locally
+
+    def snapshot(builder):
+        return {j: tuple(t.states) for j, t in builder.tracks.items()
+                if j in set(builder.landmarks())}
+
+    def gate(self, records, readmit, threshold, near=None):
+        if self._finishing and records is None:
+            states.clear()
+            states.update(snapshot(self.builder))
+        return original_gate(self, records, readmit, threshold, near)
+
+    def local(self, line_ids):
+        after = snapshot(self.builder)
+        changed = set()
+        for j, before in states.items():
+            now = after.get(j)
+            was_active = [s is ObservationState.ACTIVE for s in before]
+            is_active = [s is ObservationState.ACTIVE for s in now[: len(before)]] if now else []
+            if now is not None and was_active != is_active:
+                changed.add(j)
+        seen.append((changed, list(line_ids)))
+        return original_local(self, line_ids)
+
+    monkeypatch.setattr(IsamRunner, "_gate", gate)
+    monkeypatch.setattr(IsamRunner, "_converge_locally", local)
+    builder, runner = _run(log, IsamConfig(final_local_round_fraction=1.0))
+    assert runner.local_rounds >= 1 and len(seen) == runner.local_rounds
+    for changed, line_ids in seen:
+        assert set(line_ids) == changed and changed
+
+    # and the end is the whole-graph optimum within the final tolerance
+    graph = runner._active_graph()
+    error_of = builder.graph_error_function()
+    tight = levenberg_marquardt(graph, runner.estimate,
+                                LMParams(max_iterations=50, absolute_error_tol=1e-4,
+                                         relative_error_tol=1e-12, diagonal_damping=True,
+                                         lambda_schedule="nielsen"),
+                                frozen=builder.batch.frozen)
+    assert error_of(runner.estimate) - tight.error <= runner._absolute_tol()
+
+
+def test_no_local_round_when_off_or_when_the_gate_changed_much(log):
+    _, off = _run(log, IsamConfig(final_local_round_fraction=None))
+    assert off.local_rounds == 0
+    _, strict = _run(log, IsamConfig(final_local_round_fraction=1e-9))
+    assert strict.local_rounds == 0
