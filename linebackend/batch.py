@@ -25,7 +25,13 @@ import numpy as np
 
 from linebackend.factors.keys import line_u_key, line_w_key, pose_key, values_subset
 from linebackend.geometry import world_tangent_D_anchored_tangent
-from linebackend.graph import CHI2_2DOF, POSE_DOF, GraphBuilder, refine_moving_landmarks
+from linebackend.graph import (
+    CHI2_2DOF,
+    POSE_DOF,
+    GraphBuilder,
+    gauss_newton_pose_steps,
+    refine_moving_landmarks,
+)
 from linebackend.levenberg_marquardt import LMParams, bound_block_steps, levenberg_marquardt
 from linebackend.tracks import TrackReason
 
@@ -59,6 +65,11 @@ class BatchConfig:
     #: alone at the new poses, as the iSAM2 mode's ``final_line_refine_step`` (and, as there,
     #: not on logs weighted with the tiny σ floor); ``None``: off
     line_refine_step: float | None = 0.01
+    #: Undamped Gauss–Newton steps after the last round, each followed by every landmark
+    #: refined alone at the new poses (:func:`linebackend.graph.gauss_newton_pose_steps`, as
+    #: the iSAM2 mode's ``final_pose_steps``; 0: none). Not with ``fix_poses``, nor on a log
+    #: weighted with the tiny σ floor (σ = 0).
+    pose_steps: int = 2
     outlier_rounds: int = 2
     outlier_chi2: float = CHI2_2DOF[0.999]
     readmit_chi2: float = CHI2_2DOF[0.99]
@@ -81,6 +92,8 @@ class BatchResult:
     landmarks_demoted: int = 0
     #: landmarks seated on another line after the first round (GraphBuilder.reseat_landmarks)
     landmarks_reseated: int = 0
+    #: Gauss–Newton pose steps kept after the last round (``BatchConfig.pose_steps``)
+    pose_steps: int = 0
     pose_covariances: dict[int, np.ndarray] = field(default_factory=dict)
     line_covariances: dict[int, np.ndarray] = field(default_factory=dict)
     seconds: float = 0.0
@@ -222,6 +235,28 @@ def run_batch(
                 estimate.insert(new_values)
         if r == 0 and a == 0 and added == 0:
             break
+    stiff = builder.pixel_sigma < builder.gate_sigma
+    if config.pose_steps > 0 and not config.fix_poses and not stiff:
+        graph = active_graph(builder)
+        error_of = builder.graph_error_function()
+        blocks = [(line_u_key(j), line_w_key(j)) for j in builder.landmarks()]
+
+        def bound_step(delta: gtsam.VectorValues) -> gtsam.VectorValues:
+            if config.max_line_step is None:
+                return delta
+            return bound_block_steps(delta, blocks, config.max_line_step)
+
+        estimate = values_subset(estimate, graph.keyVector())
+        estimate, pose_steps = gauss_newton_pose_steps(
+            builder, graph, estimate, error_of(estimate), config.pose_steps, error_of,
+            bound_step, config.absolute_error_tol)
+        if pose_steps:  # one more iteration (of the costs, and for a recording)
+            iterations += 1
+            costs.append(error_of(estimate))
+            if on_iteration is not None:
+                on_iteration(estimate)
+    else:
+        pose_steps = 0
     result = BatchResult(
         estimate=estimate,
         iterations=iterations,
@@ -232,6 +267,7 @@ def run_batch(
         readmitted=readmitted,
         landmarks_demoted=demoted,
         landmarks_reseated=reseated,
+        pose_steps=pose_steps,
     )
     if config.covariances:
         t0 = time.perf_counter()

@@ -83,6 +83,7 @@ from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.factors.line_prior import line_prior_factor
 from linebackend.factors.line_reprojection import LineReprojectionBatch, _GrowingArray
 from linebackend.geometry import orthonormal_from_plucker, plucker_from_orthonormal
+from linebackend.levenberg_marquardt import is_indeterminant
 from linebackend.line_refinement import Loss, refine_lines_at_fixed_cameras, row_losses
 from linebackend.tracks import (
     EXCLUDED_STATES,
@@ -1733,3 +1734,49 @@ def refine_moving_landmarks(builder: GraphBuilder, values: gtsam.Values,
         out.update(line_u_key(line_id), U)
         out.update(line_w_key(line_id), W)
     return out
+
+
+def gauss_newton_pose_steps(
+    builder: GraphBuilder, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+    cost: float, steps: int, error_of, bound_step, absolute_tol: float,
+) -> tuple[gtsam.Values, int]:
+    """Undamped Gauss–Newton steps, each followed by every landmark refined alone.
+
+    For the end of a final Levenberg–Marquardt (the iSAM2 mode's and the batch's): LM's
+    damping crawls along directions the data determine weakly — the scale of the map, fixed
+    by the odometry alone — and its tolerances stop it there; an undamped step goes to the
+    quadratic model's optimum along them at once, but overshoots on weakly constrained lines
+    (measured, growing warehouse 2000 frames: alone, it raised the cost from 46 069 to
+    51 350). So the step of ``graph`` linearised at ``values`` is taken for the poses and the
+    lines (``bound_step(delta)`` shortens parts of it, e.g. each line's to LM's trust region),
+    then every landmark is refined alone at the new poses
+    (:meth:`GraphBuilder.refine_landmarks_at_poses`), and the step is kept when the cost
+    (``error_of``, whose value at ``values`` is ``cost``) went down: there, 46 066.6, and ATE
+    7.1 → 1.2 cm. At most ``steps`` steps, stopping after one that gains at most
+    ``absolute_tol`` or that is not kept, or when the undamped system is singular. Returns the
+    values (``values`` itself when no step was kept) and the number of steps kept.
+    """
+    taken = 0
+    for _ in range(steps):
+        with builder.batch.frozen(values):
+            linear = graph.linearize(values)
+        try:
+            delta = linear.optimize()
+        except RuntimeError as exc:
+            if not is_indeterminant(exc):
+                raise
+            break
+        candidate = values.retract(bound_step(delta))
+        for line_id, (U, W) in builder.refine_landmarks_at_poses(  # noqa: N806
+                candidate, builder.landmarks()).items():
+            candidate.update(line_u_key(line_id), U)
+            candidate.update(line_w_key(line_id), W)
+        new_cost = float(error_of(candidate))
+        if not new_cost < cost:
+            break
+        gain = cost - new_cost
+        values, cost = candidate, new_cost
+        taken += 1
+        if gain <= absolute_tol:
+            break
+    return values, taken

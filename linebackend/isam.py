@@ -49,7 +49,12 @@ import numpy as np
 
 from linebackend.errors import LineBackendError
 from linebackend.factors.keys import copy_value, line_u_key, line_w_key, pose_key, values_subset
-from linebackend.graph import CHI2_2DOF, GraphBuilder, refine_moving_landmarks
+from linebackend.graph import (
+    CHI2_2DOF,
+    GraphBuilder,
+    gauss_newton_pose_steps,
+    refine_moving_landmarks,
+)
 from linebackend.levenberg_marquardt import (
     LMParams,
     bound_block_steps,
@@ -580,42 +585,11 @@ class IsamRunner:
 
     def _pose_steps(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                     cost: float) -> gtsam.Values:
-        """Undamped Gauss–Newton steps, each followed by every landmark refined alone.
-
-        LM's damping crawls along directions the data determine weakly — the scale of the
-        map, fixed by the odometry alone — and stops there by its tolerances; an undamped
-        step goes to the quadratic model's optimum along them at once, but overshoots on
-        weakly constrained lines (alone, it raised the cost). So the step is taken for the
-        poses and the lines (each line's part bounded as in LM), then every landmark is
-        refined alone at the new poses (:meth:`GraphBuilder.refine_landmarks_at_poses`), and
-        the step is kept when the cost went down; at most ``final_pose_steps`` steps, stopping
-        once one gains less than the absolute tolerance. Measured (docs/backend.md, "Gauss–
-        Newton pose steps after LM"), growing warehouse 2000 frames: ATE 7.1 → 1.2 cm.
-        """
-        error_of = self._graph_error_function()
-        builder = self.builder
-        for _ in range(self.config.final_pose_steps):
-            with builder.batch.frozen(values):
-                linear = graph.linearize(values)
-            try:
-                delta = linear.optimize()
-            except RuntimeError as exc:
-                if not is_indeterminant(exc):
-                    raise
-                break
-            candidate = values.retract(self._bound_line_steps(delta))
-            for line_id, (U, W) in builder.refine_landmarks_at_poses(  # noqa: N806
-                    candidate, builder.landmarks()).items():
-                candidate.update(line_u_key(line_id), U)
-                candidate.update(line_w_key(line_id), W)
-            new_cost = error_of(candidate)
-            if not new_cost < cost:
-                break
-            gain = cost - new_cost
-            values, cost = candidate, new_cost
-            self.pose_steps_taken += 1
-            if gain <= self._absolute_tol():
-                break
+        """:func:`~linebackend.graph.gauss_newton_pose_steps` (``final_pose_steps`` of them)."""
+        values, taken = gauss_newton_pose_steps(
+            self.builder, graph, values, cost, self.config.final_pose_steps,
+            self._graph_error_function(), self._bound_line_steps, self._absolute_tol())
+        self.pose_steps_taken += taken
         return values
 
     def _local_round_lines(self, before: np.ndarray) -> list[int] | None:

@@ -145,3 +145,23 @@ def test_no_local_round_when_off_or_when_the_gate_changed_much(log):
     assert off.local_rounds == 0
     _, strict = _run(log, IsamConfig(final_local_round_fraction=1e-9))
     assert strict.local_rounds == 0
+
+
+def test_batch_pose_steps_after_a_short_lm_reach_the_optimum(log):
+    from linebackend.batch import BatchConfig, run_batch
+
+    builder, runner = _run(log, IsamConfig(final_pose_steps=0, final_local_round_fraction=None))
+    optimum = runner.estimate
+    perturbed = _scaled(builder, optimum, 1.05)
+    short = BatchConfig(max_iterations=2, outlier_rounds=0, pose_steps=0)
+    without = run_batch(builder, perturbed, short)
+    with_steps = run_batch(builder, perturbed, BatchConfig(max_iterations=2, outlier_rounds=0,
+                                                           pose_steps=3))
+    assert without.pose_steps == 0 and with_steps.pose_steps >= 1
+    assert with_steps.iterations == without.iterations + 1
+    assert with_steps.iteration_costs[-1] == pytest.approx(
+        builder.graph_error_function()(with_steps.estimate))
+    off = np.abs(_positions(builder, without.estimate) - _positions(builder, optimum)).max()
+    on = np.abs(_positions(builder, with_steps.estimate) - _positions(builder, optimum)).max()
+    assert on < 0.5 * off
+    assert with_steps.final_error < without.final_error
