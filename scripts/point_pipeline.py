@@ -80,8 +80,12 @@ def landmark_key(track_id: int) -> int:
     return gtsam.symbol("l", int(track_id))
 
 
-def run_point_pipeline(log_path, gt_path, seed: int = 1) -> dict:
-    """Run the point pipeline on a log; see the module docstring. ``seed`` seeds every draw."""
+def run_point_pipeline(log_path, gt_path, seed: int = 1, on_update=None) -> dict:
+    """Run the point pipeline on a log; see the module docstring. ``seed`` seeds every draw.
+
+    ``on_update(frame, isam, result, seconds)``, if given, is called after each frame's
+    ``ISAM2.update`` (e.g. ``scripts/bench_tree.py`` reads the Bayes tree there).
+    """
     t0 = time.perf_counter()
     header, frames, _ = read_segment_log(log_path)
     groundtruth = read_groundtruth(gt_path)
@@ -143,7 +147,10 @@ def run_point_pipeline(log_path, gt_path, seed: int = 1) -> dict:
                 values.insert(landmark_key(track_id), initial)
                 graph.add(gtsam.PriorFactorPoint3(landmark_key(track_id), initial, prior))
                 inserted.add(track_id)
-        isam.update(graph, values)
+        t_update = time.perf_counter()
+        result = isam.update(graph, values)
+        if on_update is not None:
+            on_update(f, isam, result, time.perf_counter() - t_update)
         updates += 1
         previous = f
     result = isam.calculateEstimate()

@@ -91,3 +91,58 @@ def test_bench_scale_end_to_end(tmp_path):
     # a rerun reuses the cached logs (no "simulated" line)
     again = subprocess.run(command, capture_output=True, text=True, check=True)
     assert "simulated" not in again.stdout and "simulated" in done.stdout
+
+
+def test_tree_stats_of_a_known_bayes_tree(tmp_path):
+    """scripts/bench_tree.py's clique statistics against a tree whose shape is known."""
+    bench_tree = _load("bench_tree")
+    import gtsam
+
+    # a chain of 3 poses, batch-eliminated into one clique: frontal 18 dims, no separator
+    graph = gtsam.NonlinearFactorGraph()
+    noise = gtsam.noiseModel.Isotropic.Sigma(6, 0.1)
+    values = gtsam.Values()
+    for k in range(3):
+        values.insert(gtsam.symbol("x", k), gtsam.Pose3())
+        if k:
+            graph.add(gtsam.BetweenFactorPose3(gtsam.symbol("x", k - 1), gtsam.symbol("x", k),
+                                               gtsam.Pose3(), noise))
+    graph.add(gtsam.PriorFactorPose3(gtsam.symbol("x", 0), gtsam.Pose3(), noise))
+    # and a point seen from the last pose only (a leaf clique: frontal 3, separator 6)
+    graph.add(gtsam.PriorFactorPoint3(gtsam.symbol("l", 0), np.array([0.0, 0.0, 5.0]),
+                                      gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+    graph.add(gtsam.GenericProjectionFactorCal3_S2(
+        np.array([320.0, 240.0]), gtsam.noiseModel.Isotropic.Sigma(2, 1.0),
+        gtsam.symbol("x", 2), gtsam.symbol("l", 0), gtsam.Cal3_S2(500, 500, 0, 320, 240)))
+    values.insert(gtsam.symbol("l", 0), np.array([0.0, 0.0, 5.0]))
+    isam = gtsam.ISAM2()
+    isam.update(graph, values)
+    path = tmp_path / "tree.dot"
+    isam.saveGraph(str(path))
+    text = path.read_text()
+    cliques = []
+    for label in text.split('label="')[1:]:
+        frontal, _, separator = label.split('"')[0].partition(":")
+        cliques.append((frontal.count(",") + 1, separator.strip()))
+    stats = bench_tree.tree_stats(text)
+    assert stats["cliques"] == len(cliques) >= 1
+    # every variable is frontal in exactly one clique: 3 poses and a point, 21 dimensions
+    dims = [(f, s) for f, s in _frontal_separator_dims(text)]
+    assert sum(f for f, _ in dims) == 21
+    assert stats["max_sep_dim"] == max(s for _, s in dims)
+    assert stats["sep_mb"] == pytest.approx(sum(s * s for _, s in dims) * 8 / 2**20)
+    assert stats["cond_mb"] == pytest.approx(sum(f * (f + s) for f, s in dims) * 8 / 2**20)
+    assert bench_tree.tree_stats("digraph G{\n}")["cliques"] == 0
+
+
+def _frontal_separator_dims(dot_text: str) -> list[tuple[int, int]]:
+    """Independent reading of saveGraph labels: keys like 'x2', 'l0'; ':' before the separator."""
+    out = []
+    size = {"x": 6, "l": 3}
+    for label in dot_text.split('label="')[1:]:
+        body = label.split('"')[0]
+        frontal, _, separator = body.partition(":")
+        f = sum(size[k.strip()[0]] for k in frontal.split(",") if k.strip())
+        s = sum(size[k.strip()[0]] for k in separator.split(",") if k.strip())
+        out.append((f, s))
+    return out
