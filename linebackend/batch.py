@@ -53,8 +53,8 @@ class BatchConfig:
     relative_error_tol: float = 1e-5
     absolute_error_tol: float = 1.0
     #: ... the absolute tolerance only once a step moves no pose by more than this (as the
-    #: iSAM2 mode's ``final_pose_step_tol``)
-    pose_step_tol: float = 1e-4
+    #: iSAM2 mode's ``final_pose_step_tol``: off, the pose steps at the end follow the poses)
+    pose_step_tol: float = float("inf")
     #: see :class:`linebackend.levenberg_marquardt.LMParams`
     lambda_schedule: str = "nielsen"
     diagonal_damping: bool = True

@@ -118,10 +118,15 @@ class IsamConfig:
     #: 0.3 %, the χ² of 18 in ~12 k residuals.)
     final_absolute_tol: float = 1.0
     #: ... but only once the step moves no pose by more than this (rad and m, the largest
-    #: tangent component): measured, room 60 frames, 5 % wrong associations, the absolute
-    #: tolerance alone stopped LM while the trajectory still moved (ATE 1.90 cm instead of
-    #: 1.72 cm at the optimum).
-    final_pose_step_tol: float = 1e-4
+    #: tangent component). Off (∞) since the pose steps at the end (``final_pose_steps``) take
+    #: the trajectory where LM would still have moved it: measured, the full regression suite
+    #: passed with every median within ±4 % (room sweep distance 0.86 → 0.76 m, corridor at
+    #: 15 % distance 23.1 → 21.4 mm, endpoint 51.5 → 53.0 mm), summed case time 377 → 340 s;
+    #: growing warehouse 2000 frames final convergence 35.8 → 32.0 s, the same accuracy.
+    #: (Before the pose steps, 1e-4: on room 60 frames, 5 % wrong associations, the absolute
+    #: tolerance alone stopped LM while the trajectory still moved, ATE 1.90 cm instead of
+    #: 1.72 cm at the optimum.)
+    final_pose_step_tol: float = float("inf")
     #: λ schedule of the final LM (see :class:`LMParams`): Nielsen's does not alternate
     #: between rejected undamped and accepted damped steps (measured: half the solves).
     #: ``None``: GTSAM's ("fixed") for a log weighted with the tiny σ floor (σ = 0), where
