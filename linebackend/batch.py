@@ -7,7 +7,9 @@ Conventions: poses ``gtsam.Pose3`` T_world_camera (right perturbation, ξ = [ω,
 from given initial values (the iSAM2 estimate, or the pose guesses plus triangulation), then
 applies the same χ² gate as the iSAM2 runner (``|e|²/σ² > outlier_chi2`` removes an
 observation, ``< readmit_chi2`` readmits a removed or triangulation-rejected one) and
-re-optimises, for at most ``outlier_rounds`` rounds or until nothing changes. With
+re-optimises, for at most ``outlier_rounds`` rounds or until nothing changes; then at most
+``pose_steps`` undamped Gauss–Newton steps, each followed by every landmark refined alone
+(:func:`~linebackend.graph.gauss_newton_pose_steps`; σ > 0 logs, poses not fixed). With
 ``fix_poses`` every pose gets a prior of σ = ``fixed_pose_sigma`` (1e-9 rad / m) at its initial
 value: a line-only refinement (the poses move by less than ~1e-9). With ``covariances`` the
 marginal covariances come from ``gtsam.Marginals`` at the optimum: 6×6 per pose (tangent

@@ -33,7 +33,11 @@ exceeds ``relinearize_threshold``; it runs outside the ISAM2, which is left as t
 made it (:attr:`IsamRunner.estimate` is the result; no step after finish). After the first
 convergence the tracks that grew since their last attempt are triangulated once more at the
 converged poses (:meth:`~linebackend.graph.GraphBuilder.initialise_remaining`) and join the
-next round of convergence and gating.
+next round of convergence and gating. A late round whose gate changed almost nothing refines
+only the landmarks it changed (``final_local_round_fraction``), and the end is at most
+``final_pose_steps`` undamped Gauss–Newton steps, each followed by every landmark refined alone
+at the new poses (:func:`~linebackend.graph.gauss_newton_pose_steps`): LM's damping crawls
+along the map's scale, which the odometry alone fixes.
 """
 
 from __future__ import annotations
@@ -436,7 +440,9 @@ class IsamRunner:
         gate (``outlier_chi2``) with readmission, on the converged estimate; stop when the gate
         changes nothing or after ``final_gate_rounds`` gates. After the first round's gate, the
         last triangulation attempts (:meth:`_initialise_remaining`); their new lines make a
-        next round.
+        next round. A round after the second whose gate changed at most
+        ``final_local_round_fraction`` of the observations refines only the landmarks it
+        changed (:meth:`_converge_locally`). Then :meth:`_pose_steps` (σ > 0 logs).
         """
         start = time.perf_counter()
         self._finishing = True
