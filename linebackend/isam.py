@@ -124,9 +124,9 @@ class IsamConfig:
     #: ... but only once the step moves no pose by more than this (rad and m, the largest
     #: tangent component). Off (∞) since the pose steps at the end (``final_pose_steps``) take
     #: the trajectory where LM would still have moved it: measured, the full regression suite
-    #: passed, every median within ±5 % but the room sweep's distance (0.86 → 0.76 m;
-    #: corridor at 15 % distance 23.1 → 21.4 mm, endpoint 51.5 → 53.0 mm), summed case time
-    #: 377 → 340 s;
+    #: passed, every median within ±5 % but two that improved (room sweep distance 0.86 →
+    #: 0.76 m, corridor at 15 % distance 23.1 → 21.4 mm; its endpoint error 51.5 → 53.0 mm),
+    #: summed case time 377 → 340 s;
     #: growing warehouse 2000 frames final convergence 35.8 → 32.0 s, the same accuracy.
     #: (Before the pose steps, 1e-4: on room 60 frames, 5 % wrong associations, the absolute
     #: tolerance alone stopped LM while the trajectory still moved, ATE 1.90 cm instead of
