@@ -110,16 +110,24 @@ def active_graph(builder: GraphBuilder) -> gtsam.NonlinearFactorGraph:
     return graph
 
 
-def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, frames=(),
-              lines=(), error_of=None, builder=None):
-    """LM (:mod:`linebackend.levenberg_marquardt`); appends the cost after every iteration."""
-    pose_keys = [pose_key(f) for f in frames]
+def _line_step_bound(config: BatchConfig, lines) -> Callable[[gtsam.VectorValues],
+                                                               gtsam.VectorValues]:
+    """``delta -> delta`` with each line's part shortened to ``config.max_line_step``."""
     blocks = [(line_u_key(j), line_w_key(j)) for j in lines]
 
     def bound_step(delta: gtsam.VectorValues) -> gtsam.VectorValues:
         if config.max_line_step is None:
             return delta
         return bound_block_steps(delta, blocks, config.max_line_step)
+
+    return bound_step
+
+
+def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, frames=(),
+              lines=(), error_of=None, builder=None):
+    """LM (:mod:`linebackend.levenberg_marquardt`); appends the cost after every iteration."""
+    pose_keys = [pose_key(f) for f in frames]
+    bound_step = _line_step_bound(config, lines)
 
     def poses_settled(delta: gtsam.VectorValues) -> bool:
         tol = config.pose_step_tol
@@ -241,17 +249,10 @@ def run_batch(
     if config.pose_steps > 0 and not config.fix_poses and not stiff:
         graph = active_graph(builder)
         error_of = builder.graph_error_function()
-        blocks = [(line_u_key(j), line_w_key(j)) for j in builder.landmarks()]
-
-        def bound_step(delta: gtsam.VectorValues) -> gtsam.VectorValues:
-            if config.max_line_step is None:
-                return delta
-            return bound_block_steps(delta, blocks, config.max_line_step)
-
         estimate = values_subset(estimate, graph.keyVector())
         estimate, pose_steps = gauss_newton_pose_steps(
             builder, graph, estimate, error_of(estimate), config.pose_steps, error_of,
-            bound_step, config.absolute_error_tol)
+            _line_step_bound(config, builder.landmarks()), config.absolute_error_tol)
         if pose_steps:  # one more iteration (of the costs, and for a recording)
             iterations += 1
             costs.append(error_of(estimate))

@@ -489,7 +489,7 @@ class IsamRunner:
         if not self._stiff and self.config.final_pose_steps > 0:
             graph = self._active_graph()
             values = values_subset(self.estimate, graph.keyVector())
-            stepped = self._pose_steps(graph, values, self._graph_error_function()(values))
+            stepped = self._pose_steps(graph, values)
             if stepped is not values:
                 self.estimate = stepped
                 self._isam_at_estimate = False
@@ -596,11 +596,16 @@ class IsamRunner:
         self._isam_at_estimate = True
 
     def _pose_steps(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
-                    cost: float) -> gtsam.Values:
-        """:func:`~linebackend.graph.gauss_newton_pose_steps` (``final_pose_steps`` of them)."""
+                    cost: float | None = None) -> gtsam.Values:
+        """:func:`~linebackend.graph.gauss_newton_pose_steps` (``final_pose_steps`` of them).
+
+        ``cost``: the graph's error at ``values`` (computed when not given).
+        """
+        error_of = self._graph_error_function()
         values, taken = gauss_newton_pose_steps(
-            self.builder, graph, values, cost, self.config.final_pose_steps,
-            self._graph_error_function(), self._bound_line_steps, self._absolute_tol())
+            self.builder, graph, values, error_of(values) if cost is None else cost,
+            self.config.final_pose_steps, error_of, self._bound_line_steps,
+            self._absolute_tol())
         self.pose_steps_taken += taken
         return values
 
