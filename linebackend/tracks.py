@@ -132,6 +132,17 @@ class TrackBook:
         self._tracks: dict[int, Track] = {}
         self.promotions = 0
         self.demotions = 0
+        #: ids of the tracks whose observations or state changed since :meth:`take_changed`,
+        #: in order of their first change (the replay's recording process mirrors only those)
+        self._changed: dict[int, None] = {}
+
+    def take_changed(self) -> list[int]:
+        """Return the ids of the tracks changed since the last call, and forget them.
+
+        In order of their first change since then: new tracks in the order they were made.
+        """
+        changed, self._changed = self._changed, {}
+        return list(changed)
 
     # -- reading ---------------------------------------------------------------------------------
 
@@ -185,6 +196,7 @@ class TrackBook:
         track.segments_px.append(segment_px)
         track.states.append(ObservationState.PENDING)
         track.records.append(-1)
+        self._changed[line_id] = None
         return track, len(track.frames) - 1
 
     def set_observation(
@@ -195,10 +207,27 @@ class TrackBook:
             raise ValueError("an active observation needs its factor record")
         track.states[obs] = state
         track.records[obs] = record if state is ObservationState.ACTIVE else -1
+        self._changed[track.line_id] = None
         if state in EXCLUDED_STATES:
             track.excluded.add(obs)
         else:
             track.excluded.discard(obs)
+
+    def mirror_states(self, track: Track, states: list[ObservationState],
+                      state: TrackState) -> None:
+        """Set every observation's state and the track's state (a mirror of another book).
+
+        Only for :mod:`linebackend.replay_worker`'s mirror of the replay's builder, whose
+        book made these transitions; factor records are not mirrored (−1).
+        """
+        if len(states) != len(track.states):
+            raise ValueError(f"track {track.line_id}: {len(states)} states for "
+                             f"{len(track.states)} observations")
+        track.states = list(states)
+        track.records = [-1] * len(states)
+        track.excluded = {k for k, s in enumerate(states) if s in EXCLUDED_STATES}
+        track.state = state
+        self._changed[track.line_id] = None
 
     def promote(self, track: Track, frame: int) -> None:
         """PENDING → LANDMARK; the caller then sets each observation's state."""
@@ -206,6 +235,7 @@ class TrackBook:
             raise ValueError(f"track {track.line_id} is a landmark already")
         track.state = TrackState.LANDMARK
         track.reason = TrackReason.INITIALISED
+        self._changed[track.line_id] = None
         track.initialised_at_frame = frame
         track.candidate = None
         track.history.append(Transition(frame, TrackState.LANDMARK, TrackReason.INITIALISED))
@@ -223,6 +253,7 @@ class TrackBook:
                    if s is ObservationState.ACTIVE]
         track.state = TrackState.PENDING
         track.reason = reason
+        self._changed[track.line_id] = None
         track.states = [ObservationState.PENDING] * len(track.states)
         track.records = [-1] * len(track.records)
         track.excluded = set()
@@ -246,6 +277,7 @@ class TrackBook:
         """
         track.reason = reason
         track.candidate = None
+        self._changed[track.line_id] = None
         if (reason in (TrackReason.UNCERTAIN, TrackReason.DEGENERATE) and candidate is not None
                 and np.all(np.isfinite(candidate[0])) and np.all(np.isfinite(candidate[1]))):
             track.candidate = (np.asarray(candidate[0], float), np.asarray(candidate[1], float))

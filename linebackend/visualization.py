@@ -1112,6 +1112,30 @@ class RerunRecorder:
         self.rec.set_sinks(*sinks, default_blueprint=blueprint)
         if self.path is not None and not self.spawned and spawn:
             self._say(f"saving the recording to {self.path} instead")
+        self._blueprint = blueprint
+        self._logged = False
+        #: set once another process writes this recording (:meth:`hand_over`)
+        self.handed_over = False
+
+    def can_hand_over(self) -> bool:
+        """Whether another process can take this recording over: a file only, nothing logged."""
+        return (self.path is not None and not self.spawned and not self._logged
+                and not self.handed_over)
+
+    def hand_over(self) -> dict:
+        """Give the recording to another process; returns its :class:`RerunRecorder` arguments.
+
+        This stream is closed and its temporary file removed; the other process makes its own
+        and moves it to :attr:`path` when it closes. :meth:`close` and :meth:`abort` here then
+        only disconnect.
+        """
+        if not self.can_hand_over():
+            raise LineBackendError("only a file recording with nothing logged can be handed over")
+        recording_id = self.rec.get_recording_id()
+        self.abort()
+        self.handed_over = True
+        return dict(rrd_path=str(self.path), blueprint=self._blueprint,
+                    recording_id=recording_id)
 
     def _say(self, text: str) -> None:
         self.messages.append(text)
@@ -1151,6 +1175,7 @@ class RerunRecorder:
 
     def set_frame(self, frame: int, stamp: float | None = None) -> None:
         """Set the ``frame`` timeline (and ``stamp``, seconds, when given)."""
+        self._logged = True
         if self._last_frame is None or int(frame) <= self._last_frame:
             self._image_cleared.clear()  # not a step forward: clear again when empty
         self._last_frame = int(frame)
@@ -1175,6 +1200,7 @@ class RerunRecorder:
         world_up: WorldUp = WorldUp.Z,
     ) -> None:
         """Log the static content: conventions, the pinhole, true lines, plot styles."""
+        self._logged = True
         rr = self._rr
         self.rec.log(WORLD, world_up.view_coordinates(), static=True)
         if header is not None:
@@ -1629,6 +1655,7 @@ def replay_isam(
     isam_config: IsamConfig = IsamConfig(),  # noqa: B008 - frozen dataclass
     on_step: Callable[[int, IsamRunner], None] | None = None,
     thresholds: Thresholds | None = None,
+    parallel: bool | None = None,
 ) -> ReplayResult:
     """Run iSAM2 frame by frame and log the state after every update on the ``frame`` timeline.
 
@@ -1641,54 +1668,119 @@ def replay_isam(
     every change logged), with the line-only estimates of the tracks that are not landmarks
     (:meth:`GraphBuilder.line_only_estimates`, as the pipeline's map): the lines there are
     those of ``refine``'s map, with their quality flags.
+
+    ``parallel`` (default: when the recording goes to a file only and the machine has two
+    cores or more): the logging runs in a recording process beside the iSAM2 steps
+    (:mod:`linebackend.replay_worker`), fed a mirror of the builder after every frame; the
+    recording is the same as this process would log. ``on_step`` runs in this process.
     """
     if not frames:
         raise LineBackendError("the log holds no frames")
     thresholds = Thresholds.visible() if thresholds is None else thresholds
     builder = GraphBuilder(header, graph_config)
     runner = IsamRunner(builder, isam_config)
+    if parallel is None:
+        parallel = recorder.can_hand_over() and (os.cpu_count() or 1) >= 2
+    if parallel:
+        from linebackend.replay_worker import replay_in_parallel
+
+        return replay_in_parallel(header, frames, recorder, groundtruth, colouring,
+                                  graph_config, builder, runner, on_step, thresholds)
     tracker = IncrementalMap(builder, thresholds)
+    logger = FrameLogger(recorder, builder, tracker, colouring, groundtruth, thresholds)
     recorder.log_setup(header, groundtruth)
     logged = []
-    odometry: list[np.ndarray] = []
-    truth: list[np.ndarray] = []
     for frame in frames:
         stats: UpdateStats = runner.step(frame)
-        recorder.set_frame(frame.frame, stamp=frame.stamp)
-        snapshot = tracker.snapshot(runner.estimate)
-        recorder.log_trajectory(TRAJECTORY_ESTIMATE, snapshot.positions_world, COLOUR_ESTIMATE,
-                                thresholds)
-        recorder.log_lines(drawn_lines_of(snapshot, colouring, groundtruth), thresholds)
-        odometry.extend(np.asarray(builder.initial_poses[f].translation(), dtype=float)
-                        for f in builder.frames[len(odometry):])
-        recorder.log_odometry(np.array(odometry))
-        if groundtruth is not None:
-            truth.extend(np.asarray(groundtruth.poses[int(f)].translation(), dtype=float)
-                         for f in snapshot.frames[len(truth):] if int(f) in groundtruth.poses)
-            recorder.log_trajectory(TRAJECTORY_GROUNDTRUTH, np.array(truth), COLOUR_GROUNDTRUTH)
-            recorder.log_accuracy(snapshot, groundtruth)
-        _log_counts(recorder, snapshot)
-        recorder.log_scalar("outliers", runner.outliers_removed)
-        recorder.log_scalar("update_ms", 1e3 * stats.update_seconds)
-        if runner.estimate.exists(pose_key(frame.frame)):
-            recorder.log_camera(runner.estimate.atPose3(pose_key(frame.frame)))
-        recorder.log_image(frame_image(builder, frame, runner.estimate, snapshot))
+        logger.log_frame(frame, runner.estimate, runner.outliers_removed, stats.update_seconds)
         logged.append(int(frame.frame))
         if on_step is not None:
             on_step(int(frame.frame), runner)
-    runner.finish()
-    final_frame = int(frames[-1].frame) + 1
-    recorder.set_frame(final_frame)
-    line_only = builder.line_only_estimates(runner.estimate)
-    snapshot = snapshot_from_values(builder, runner.estimate, line_only, final=True)
-    _log_state(recorder, builder, snapshot, colouring, groundtruth)
-    recorder.log_scalar("outliers", runner.outliers_removed)
-    recorder.log_image(frame_image(builder, frames[-1], runner.estimate, snapshot))
-    logged.append(final_frame)
+    final = final_state(builder, runner, frames)
+    log_final_state(recorder, final, colouring, groundtruth)
+    logged.append(final.frame)
     return ReplayResult(
-        builder, snapshot, runner=runner, values=runner.estimate, frames_logged=logged,
+        builder, final.snapshot, runner=runner, values=runner.estimate, frames_logged=logged,
         tracker=tracker,
     )
+
+
+class FrameLogger:
+    """Logs the replay's state after one frame's iSAM2 update (``frame`` timeline).
+
+    What :func:`replay_isam` logs per frame, in the replay's process or in its recording
+    process (:mod:`linebackend.replay_worker`, which feeds it a mirror of the builder): the
+    estimated trajectory and the map through ``tracker`` (:class:`IncrementalMap`), the
+    odometry and ground-truth trajectories, the plots, the camera and the frame's image.
+    """
+
+    def __init__(self, recorder: RerunRecorder, builder: GraphBuilder, tracker: IncrementalMap,
+                 colouring: LineColouring, groundtruth: GroundTruth | None,
+                 thresholds: Thresholds) -> None:
+        self.recorder, self.builder, self.tracker = recorder, builder, tracker
+        self.colouring, self.groundtruth, self.thresholds = colouring, groundtruth, thresholds
+        self._odometry: list[np.ndarray] = []
+        self._truth: list[np.ndarray] = []
+
+    def log_frame(self, frame: Frame, values: gtsam.Values, outliers_removed: int,
+                  update_seconds: float) -> None:
+        """Log the state at ``values`` (the estimate after ``frame``'s update)."""
+        recorder, builder, groundtruth = self.recorder, self.builder, self.groundtruth
+        recorder.set_frame(frame.frame, stamp=frame.stamp)
+        snapshot = self.tracker.snapshot(values)
+        recorder.log_trajectory(TRAJECTORY_ESTIMATE, snapshot.positions_world, COLOUR_ESTIMATE,
+                                self.thresholds)
+        recorder.log_lines(drawn_lines_of(snapshot, self.colouring, groundtruth), self.thresholds)
+        self._odometry.extend(np.asarray(builder.initial_poses[f].translation(), dtype=float)
+                              for f in builder.frames[len(self._odometry):])
+        recorder.log_odometry(np.array(self._odometry))
+        if groundtruth is not None:
+            self._truth.extend(
+                np.asarray(groundtruth.poses[int(f)].translation(), dtype=float)
+                for f in snapshot.frames[len(self._truth):] if int(f) in groundtruth.poses)
+            recorder.log_trajectory(TRAJECTORY_GROUNDTRUTH, np.array(self._truth),
+                                    COLOUR_GROUNDTRUTH)
+            recorder.log_accuracy(snapshot, groundtruth)
+        _log_counts(recorder, snapshot)
+        recorder.log_scalar("outliers", outliers_removed)
+        recorder.log_scalar("update_ms", 1e3 * update_seconds)
+        if values.exists(pose_key(frame.frame)):
+            recorder.log_camera(values.atPose3(pose_key(frame.frame)))
+        recorder.log_image(frame_image(builder, frame, values, snapshot))
+
+
+@dataclass(frozen=True, eq=False)
+class FinalState:
+    """What the replay logs after :meth:`IsamRunner.finish`, at ``frame`` = last + 1."""
+
+    frame: int
+    snapshot: MapSnapshot
+    odometry_world: np.ndarray
+    outliers_removed: int
+    image: FrameImage
+
+
+def final_state(builder: GraphBuilder, runner: IsamRunner, frames: Sequence[Frame]) -> FinalState:
+    """Run :meth:`IsamRunner.finish` and make the exact final map (as ``refine``'s)."""
+    runner.finish()
+    line_only = builder.line_only_estimates(runner.estimate)
+    snapshot = snapshot_from_values(builder, runner.estimate, line_only, final=True)
+    return FinalState(int(frames[-1].frame) + 1, snapshot, _odometry_positions(builder),
+                      runner.outliers_removed,
+                      frame_image(builder, frames[-1], runner.estimate, snapshot))
+
+
+def log_final_state(recorder: RerunRecorder, final: FinalState, colouring: LineColouring,
+                    groundtruth: GroundTruth | None) -> None:
+    """Log :class:`FinalState` (every change: the map is logged whole)."""
+    recorder.set_frame(final.frame)
+    recorder.log_map(final.snapshot, colouring, groundtruth)
+    recorder.log_odometry(final.odometry_world)
+    _log_counts(recorder, final.snapshot)
+    if groundtruth is not None:
+        recorder.log_accuracy(final.snapshot, groundtruth)
+    recorder.log_scalar("outliers", final.outliers_removed)
+    recorder.log_image(final.image)
 
 
 def _log_state(recorder, builder, snapshot, colouring, groundtruth) -> None:
