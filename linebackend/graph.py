@@ -72,7 +72,7 @@ import enum
 import math
 import time
 import warnings
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 import gtsam
@@ -341,6 +341,33 @@ def line_from_orthonormal(U: gtsam.Rot3, W: gtsam.Rot2) -> tuple[np.ndarray, np.
     return d / s_abs, m / s_abs
 
 
+def pose_matrices(estimate, frames: Sequence[int]) -> np.ndarray:
+    """``(n, 4, 4)`` matrices of the poses T_world_camera of ``frames`` in ``estimate``.
+
+    ``estimate`` is a ``gtsam.Values`` or has ``pose_matrices(frames)`` (the replay's
+    recording process, :class:`linebackend.replay_worker.EstimateArrays`).
+    """
+    arrays = getattr(estimate, "pose_matrices", None)
+    if arrays is not None:
+        return arrays(frames)
+    return np.array([estimate.atPose3(pose_key(int(f))).matrix() for f in frames]).reshape(
+        -1, 4, 4)
+
+
+def line_arrays(estimate, line_ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """``U`` ``(n, 3, 3)`` and ``W = (cos, sin)`` ``(n, 2)`` of landmarks in ``estimate``.
+
+    ``estimate`` is a ``gtsam.Values`` or has ``line_arrays(line_ids)`` (as
+    :func:`pose_matrices`).
+    """
+    arrays = getattr(estimate, "line_arrays", None)
+    if arrays is not None:
+        return arrays(line_ids)
+    rotations = np.array([estimate.atRot3(line_u_key(int(j))).matrix() for j in line_ids])
+    angles = [estimate.atRot2(line_w_key(int(j))) for j in line_ids]
+    return rotations.reshape(-1, 3, 3), np.array([(W.c(), W.s()) for W in angles]).reshape(-1, 2)
+
+
 # --------------------------------------------------------------------------- builder
 
 
@@ -599,8 +626,13 @@ class GraphBuilder:
         rows = track_rows[index]
         missing = rows[~self._pose_filled[rows]]
         if missing.size:
-            for row in np.unique(missing).tolist():
-                self._pose_rows[row] = self._pose(self.frames[row], estimate).matrix()
+            missing_rows = np.unique(missing).tolist()
+            frames = [self.frames[row] for row in missing_rows]
+            if estimate is not None and all(estimate.exists(pose_key(f)) for f in frames):
+                self._pose_rows[missing_rows] = pose_matrices(estimate, frames)
+            else:
+                for row, f in zip(missing_rows, frames, strict=True):
+                    self._pose_rows[row] = self._pose(f, estimate).matrix()
             self._pose_filled[missing] = True
         matrices = self._pose_rows[rows]
         if current is not None and current[0] in frame_row:
@@ -814,6 +846,25 @@ class GraphBuilder:
                                      values.atRot2(line_w_key(line_id)))
         anchor = self.anchors.get(line_id)
         return (d, m) if anchor is None else (d, m + np.cross(anchor, d))
+
+    def lines_from_values(self, line_ids: Sequence[int], values) -> tuple[np.ndarray,
+                                                                          np.ndarray]:
+        """:meth:`line_from_values` of many landmarks at once: ``d``, ``m`` as ``(n, 3)``.
+
+        The same arithmetic row by row (the same numbers); ``values`` as :func:`line_arrays`.
+        """
+        ids = [int(j) for j in line_ids]
+        if not ids:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        rotations, w = line_arrays(values, ids)
+        s_abs = np.maximum(np.abs(w[:, 1]), 1e-300)[:, None]
+        d = (w[:, 1:2] * rotations[:, :, 1]) / s_abs
+        m = (w[:, 0:1] * rotations[:, :, 0]) / s_abs
+        anchored = np.array([j in self.anchors for j in ids])
+        if anchored.any():
+            anchors = np.array([self.anchors[j] for j in np.asarray(ids)[anchored].tolist()])
+            m[anchored] = m[anchored] + np.cross(anchors, d[anchored])
+        return d, m
 
     def insert_line(self, values: gtsam.Values, line_id: int, d: np.ndarray,
                     m: np.ndarray) -> tuple[gtsam.Rot3, gtsam.Rot2]:
@@ -1324,10 +1375,8 @@ class GraphBuilder:
         n = len(frames)
         unique_frames, frame_index = np.unique(frames, return_inverse=True)
         unique_lines, line_index = np.unique(line_ids, return_inverse=True)
-        poses = np.array([estimate.atPose3(pose_key(int(f))).matrix() for f in unique_frames])
-        rotations = np.array([estimate.atRot3(line_u_key(int(j))).matrix() for j in unique_lines])
-        angles = [estimate.atRot2(line_w_key(int(j))) for j in unique_lines]
-        cos_sin = np.array([(W.c(), W.s()) for W in angles])
+        poses = pose_matrices(estimate, unique_frames.tolist())
+        rotations, cos_sin = line_arrays(estimate, unique_lines.tolist())
         R = poses[frame_index, :3, :3]  # noqa: N806
         # the cameras relative to the lines' anchors (see line_reprojection's docstring)
         t = poses[frame_index, :3, 3]

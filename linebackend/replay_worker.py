@@ -29,8 +29,12 @@ recording process's with its traceback.
 
 from __future__ import annotations
 
-import multiprocessing
+import os
+import pickle
 import queue as queue_module
+import subprocess
+import sys
+import threading
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -51,7 +55,7 @@ POLL_S = 1.0
 
 _OBSERVATION_STATES = list(ObservationState)
 _STATE_CODE = {state: code for code, state in enumerate(_OBSERVATION_STATES)}
-_ABORT = "abort"
+_ABORT = object()  # ends the sender thread (never sent)
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,7 +137,88 @@ class BuilderMirror:
             tracks, int(outliers_removed), float(update_seconds))
 
 
-def apply_delta(builder: GraphBuilder, delta: FrameDelta) -> gtsam.Values:
+class EstimateArrays:
+    """The estimate of a :class:`FrameDelta`, read as the replay's logging reads ``gtsam.Values``.
+
+    ``exists``, ``atPose3``, ``atRot3`` and ``atRot2`` by key, and the arrays themselves
+    (``pose_frames`` / ``pose_rows``, ``line_arrays(ids)``) for the vectorised readers
+    (:meth:`IncrementalMap._pose_rows`, :meth:`GraphBuilder.lines_from_values`); made per frame
+    without inserting every pose into a ``gtsam.Values`` (170 k inserts over a 500-frame log,
+    a quarter of the recording process's time), the objects made only when read.
+    """
+
+    def __init__(self, delta: FrameDelta, keys: _Keys) -> None:
+        self.pose_frames = delta.pose_frames
+        self.pose_rows = delta.pose_rows
+        self._line_u, self._line_w = delta.line_u, delta.line_w
+        self._pose_row = dict(zip(keys.poses(delta.pose_frames), range(len(delta.pose_frames)),
+                                  strict=True))
+        self._frame_row = {int(f): k for k, f in enumerate(delta.pose_frames.tolist())}
+        self._line_row = {int(j): k for k, j in enumerate(delta.line_ids.tolist())}
+        self._u_row = dict(zip(keys.line_u(delta.line_ids), range(len(delta.line_ids)),
+                               strict=True))
+        self._w_row = dict(zip(keys.line_w(delta.line_ids), range(len(delta.line_ids)),
+                               strict=True))
+
+    def exists(self, key: int) -> bool:
+        return key in self._pose_row or key in self._u_row or key in self._w_row
+
+    def atPose3(self, key: int) -> gtsam.Pose3:  # noqa: N802 - gtsam.Values' name
+        row = self.pose_rows[self._pose_row[key]]
+        return gtsam.Pose3(gtsam.Rot3(row[:9].reshape(3, 3)), row[9:])
+
+    def atRot3(self, key: int) -> gtsam.Rot3:  # noqa: N802 - gtsam.Values' name
+        return gtsam.Rot3(self._line_u[self._u_row[key]])
+
+    def atRot2(self, key: int) -> gtsam.Rot2:  # noqa: N802 - gtsam.Values' name
+        c, s = self._line_w[self._w_row[key]]
+        return gtsam.Rot2.fromCosSin(float(c), float(s))
+
+    def pose_matrices(self, frames) -> np.ndarray:
+        """``(n, 4, 4)`` matrices T_world_camera of ``frames`` (each must be in the estimate)."""
+        rows = self.pose_rows[[self._frame_row[int(f)] for f in frames]]
+        out = np.zeros((len(rows), 4, 4))
+        out[:, :3, :3] = rows[:, :9].reshape(-1, 3, 3)
+        out[:, :3, 3] = rows[:, 9:]
+        out[:, 3, 3] = 1.0
+        return out
+
+    def line_arrays(self, line_ids) -> tuple[np.ndarray, np.ndarray]:
+        """``U`` ``(n, 3, 3)`` and ``W = (cos, sin)`` ``(n, 2)`` of landmarks, as sent."""
+        rows = np.array([self._line_row[int(j)] for j in line_ids], dtype=np.int64)
+        return self._line_u[rows], self._line_w[rows]
+
+
+class _Keys:
+    """gtsam keys of frames and lines, each made once (``gtsam.symbol`` is a Python call)."""
+
+    def __init__(self) -> None:
+        self._pose: dict[int, int] = {}
+        self._u: dict[int, int] = {}
+        self._w: dict[int, int] = {}
+
+    @staticmethod
+    def _of(cache: dict[int, int], make, ids: np.ndarray) -> list[int]:
+        out = []
+        for i in ids.tolist():
+            key = cache.get(i)
+            if key is None:
+                key = cache[i] = make(i)
+            out.append(key)
+        return out
+
+    def poses(self, frames: np.ndarray) -> list[int]:
+        return self._of(self._pose, pose_key, frames)
+
+    def line_u(self, line_ids: np.ndarray) -> list[int]:
+        return self._of(self._u, line_u_key, line_ids)
+
+    def line_w(self, line_ids: np.ndarray) -> list[int]:
+        return self._of(self._w, line_w_key, line_ids)
+
+
+def apply_delta(builder: GraphBuilder, delta: FrameDelta,
+                keys: _Keys | None = None) -> EstimateArrays:
     """The recording's side: bring the mirror ``builder`` up to ``delta``; returns the estimate."""
     for f, stamp, pose in delta.new_frames:
         builder._frame_row[f] = len(builder.frames)
@@ -153,13 +238,7 @@ def apply_delta(builder: GraphBuilder, delta: FrameDelta) -> gtsam.Values:
         if change.anchor is not None:
             builder.anchors[change.line_id] = np.asarray(change.anchor, dtype=float)
     book.take_changed()
-    values = gtsam.Values()
-    for f, row in zip(delta.pose_frames.tolist(), delta.pose_rows, strict=True):
-        values.insert(pose_key(f), gtsam.Pose3(gtsam.Rot3(row[:9].reshape(3, 3)), row[9:]))
-    for line_id, u, w in zip(delta.line_ids.tolist(), delta.line_u, delta.line_w, strict=True):
-        values.insert(line_u_key(line_id), gtsam.Rot3(u))
-        values.insert(line_w_key(line_id), gtsam.Rot2.fromCosSin(float(w[0]), float(w[1])))
-    return values
+    return EstimateArrays(delta, _Keys() if keys is None else keys)
 
 
 @dataclass(frozen=True, eq=False)
@@ -173,8 +252,12 @@ class _Setup:
     thresholds: object
 
 
-def _record(setup: _Setup, inbox, outbox) -> None:
-    """The recording process: log every :class:`FrameDelta`, then the final state."""
+def _record(setup: _Setup, receive: Callable[[], object]) -> tuple[str, object]:
+    """The recording process: log every :class:`FrameDelta`, then the final state.
+
+    ``receive()`` returns the next item (``None``: the replay's process is gone). Returns
+    ``("done", counters)``, ``("aborted", {})`` or ``("error", traceback)``.
+    """
     from linebackend import visualization as viz
 
     recorder = None
@@ -187,96 +270,139 @@ def _record(setup: _Setup, inbox, outbox) -> None:
         logger = viz.FrameLogger(recorder, builder, tracker, setup.colouring, setup.groundtruth,
                                  setup.thresholds)
         recorder.log_setup(setup.header, setup.groundtruth)
-        parent = multiprocessing.parent_process()
+        keys = _Keys()
         while True:
-            try:
-                item = inbox.get(timeout=POLL_S)
-            except queue_module.Empty:
-                if parent is not None and not parent.is_alive():
-                    recorder.abort()
-                    return
-                continue
+            item = receive()
             if isinstance(item, FrameDelta):
-                values = apply_delta(builder, item)
+                values = apply_delta(builder, item, keys)
                 logger.log_frame(setup.frames[item.index], values, item.outliers_removed,
                                  item.update_seconds)
             elif isinstance(item, viz.FinalState):
                 viz.log_final_state(recorder, item, setup.colouring, setup.groundtruth)
                 recorder.close()
-                outbox.put(("done", dict(recomputed=tracker.recomputed,
-                                         reestimated=tracker.reestimated,
-                                         messages=recorder.messages)))
-                return
+                return "done", dict(recomputed=tracker.recomputed,
+                                    reestimated=tracker.reestimated, messages=recorder.messages)
             else:
                 recorder.abort()
-                outbox.put(("aborted", {}))
-                return
+                return "aborted", {}
     except BaseException:  # noqa: BLE001 - reported to the replay's process, which raises
         if recorder is not None:
             recorder.abort()
-        outbox.put(("error", traceback.format_exc()))
+        return "error", traceback.format_exc()
+
+
+def _child() -> None:
+    """Entry of the recording process (``python -c``): items on stdin, the outcome on stdout.
+
+    The process's own prints go to stderr (stdout is the outcome's channel).
+    """
+    results = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
+    inbox = sys.stdin.buffer
+
+    def receive():
+        try:
+            return pickle.load(inbox)
+        except EOFError:
+            return None
+
+    setup = receive()
+    outcome = ("error", "no setup received") if not isinstance(setup, _Setup) else _record(
+        setup, receive)
+    pickle.dump(outcome, results)
+    results.flush()
 
 
 class RecordingProcess:
-    """The replay's handle on the recording process (module docstring)."""
+    """The replay's handle on the recording process (module docstring).
+
+    A ``python`` subprocess (not ``multiprocessing``: its start methods would import the
+    caller's main module again in the child, a script without a ``__main__`` guard included);
+    items are pickled to its stdin by a sender thread (so the replay's process does not wait
+    on the pipe), at most :data:`QUEUE_FRAMES` of them waiting.
+    """
 
     def __init__(self, setup: _Setup) -> None:
-        context = multiprocessing.get_context("spawn")
-        self._inbox = context.Queue(maxsize=QUEUE_FRAMES)
-        self._outbox = context.Queue()
-        self._process = context.Process(target=_record, args=(setup, self._inbox, self._outbox),
-                                        daemon=True, name="linebackend-recording")
-        self._process.start()
+        self._process = subprocess.Popen(
+            [sys.executable, "-c", "from linebackend.replay_worker import _child; _child()"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        self._queue: queue_module.Queue = queue_module.Queue(maxsize=QUEUE_FRAMES)
+        self._send_error: BaseException | None = None
         self._closed = False
+        self._sender = threading.Thread(target=self._send_loop, daemon=True,
+                                        name="linebackend-recording-sender")
+        self._sender.start()
+        self.send(setup)
 
-    def _failure(self) -> LineBackendError:
+    def _send_loop(self) -> None:
+        pipe = self._process.stdin
         try:
-            kind, detail = self._outbox.get(timeout=POLL_S)
-        except queue_module.Empty:
-            kind, detail = "error", f"exit code {self._process.exitcode}"
+            while True:
+                item = self._queue.get()
+                if item is _ABORT:
+                    break
+                pickle.dump(item, pipe, protocol=pickle.HIGHEST_PROTOCOL)
+                pipe.flush()
+        except BaseException as exc:  # noqa: BLE001 - the pipe broke: the process ended
+            self._send_error = exc
+        finally:
+            try:
+                pipe.close()
+            except OSError:
+                pass
+
+    def _outcome(self) -> tuple[str, object]:
+        data = self._process.stdout.read()
+        self._process.wait()
         self._closed = True
-        return LineBackendError(f"the replay's recording process failed ({kind}):\n{detail}")
+        try:
+            return pickle.loads(data)
+        except Exception:  # noqa: BLE001 - no outcome: it died
+            return "error", f"exit code {self._process.returncode}"
 
     def send(self, item) -> None:
-        """Queue ``item``; waits while the queue is full, raises if the process died."""
+        """Queue ``item``; waits while the queue is full, raises if the process ended."""
         while True:
+            if self._send_error is not None or self._process.poll() is not None:
+                kind, detail = self._outcome()
+                raise LineBackendError(
+                    f"the replay's recording process failed ({kind}):\n{detail}")
             try:
-                self._inbox.put(item, timeout=POLL_S)
+                self._queue.put(item, timeout=POLL_S)
                 return
             except queue_module.Full:
-                if not self._process.is_alive():
-                    raise self._failure() from None
+                continue
 
     def finish(self, final) -> dict:
         """Send the final state, wait until the recording is in place; returns its counters."""
         self.send(final)
-        while True:
-            try:
-                kind, detail = self._outbox.get(timeout=POLL_S)
-                break
-            except queue_module.Empty:
-                if not self._process.is_alive():
-                    raise self._failure() from None
-        self._process.join()
-        self._closed = True
+        self._queue.put(_ABORT)  # ends the sender: the pipe is closed after the final state
+        kind, detail = self._outcome()
         if kind != "done":
             raise LineBackendError(f"the replay's recording process failed ({kind}):\n{detail}")
         return detail
 
     def abort(self) -> None:
-        """Stop the recording process; its temporary file is removed, the target untouched."""
+        """Stop the recording process; its temporary file is removed, the target untouched.
+
+        The queued items are dropped and stdin closed: the process sees the end of its input
+        (``None``), aborts its recording and exits.
+        """
         if self._closed:
             return
-        self._closed = True
+        while True:
+            try:
+                self._queue.get_nowait()
+            except queue_module.Empty:
+                break
+        self._queue.put(_ABORT)
+        self._sender.join(timeout=30.0)
         try:
-            self._inbox.put(_ABORT, timeout=POLL_S)
-            self._outbox.get(timeout=30.0)
-        except (queue_module.Full, queue_module.Empty):
-            pass
-        self._process.join(timeout=30.0)
-        if self._process.is_alive():
-            self._process.terminate()
-            self._process.join()
+            self._process.wait(timeout=60.0)
+        except subprocess.TimeoutExpired:
+            self._process.kill()
+        self._outcome()
 
 
 def replay_in_parallel(header: SegmentLogHeader, frames: Sequence[Frame], recorder,

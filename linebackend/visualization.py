@@ -1464,7 +1464,17 @@ class IncrementalMap:
         self.reestimated = 0
 
     def _pose_rows(self, values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
-        """Poses of ``values`` as ``(frames, (k, 12) rows)`` in frame order (key order)."""
+        """Poses of ``values`` as ``(frames, (k, 12) rows)`` in frame order (key order).
+
+        ``values`` may also be the recording process's
+        :class:`~linebackend.replay_worker.EstimateArrays`, which holds those rows.
+        """
+        rows = getattr(values, "pose_rows", None)
+        if rows is not None:
+            if len(rows) != len(self._frames):
+                self._frames = values.pose_frames.tolist()
+                self._row_of = {f: k for k, f in enumerate(self._frames)}
+            return np.array(self._frames, dtype=np.int64), rows
         poses = gtsam.utilities.extractPose3(values)
         if len(poses) != len(self._frames):
             frames = sorted(f for f in self.builder.frames if values.exists(pose_key(f)))
@@ -1487,14 +1497,14 @@ class IncrementalMap:
         reestimate: list[int] = []
         keep: dict[int, int] = {}
         exact_residuals = self.thresholds.position_m <= 0
-        for line_id in builder.landmarks():
-            u_key, w_key = line_u_key(line_id), line_w_key(line_id)
-            if not values.exists(u_key) or not values.exists(w_key):
-                continue
+        present = [j for j in builder.landmarks()
+                   if values.exists(line_u_key(j)) and values.exists(line_w_key(j))]
+        directions, moments = builder.lines_from_values(present, values)
+        for k, line_id in enumerate(present):
             track = builder.tracks[line_id]
             cache = self.lines.get(line_id) or _LandmarkCache()
             current[line_id] = cache
-            lines[line_id] = builder.line_from_values(line_id, values)
+            lines[line_id] = directions[k], moments[k]
             signature = (len(track), track.states.count(active))
             if signature == cache.signature:
                 continue
