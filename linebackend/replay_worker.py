@@ -100,7 +100,7 @@ class BuilderMirror:
 
     def delta(self, index: int, values: gtsam.Values, outliers_removed: int,
               update_seconds: float) -> FrameDelta:
-        """The delta after frame ``index`` (into the replayed frames) at estimate ``values``."""
+        """Return the delta after frame ``index`` (into the replayed frames) at ``values``."""
         builder = self.builder
         new_frames = [(f, builder.stamps[f], builder.initial_poses[f].matrix())
                       for f in builder.frames[self._frames_sent:]]
@@ -161,16 +161,20 @@ class EstimateArrays:
                                strict=True))
 
     def exists(self, key: int) -> bool:
+        """Whether ``key`` (a pose or line key) is in the estimate."""
         return key in self._pose_row or key in self._u_row or key in self._w_row
 
     def atPose3(self, key: int) -> gtsam.Pose3:  # noqa: N802 - gtsam.Values' name
+        """Return the pose T_world_camera of a pose key."""
         row = self.pose_rows[self._pose_row[key]]
         return gtsam.Pose3(gtsam.Rot3(row[:9].reshape(3, 3)), row[9:])
 
     def atRot3(self, key: int) -> gtsam.Rot3:  # noqa: N802 - gtsam.Values' name
+        """Return the U of a line's U key."""
         return gtsam.Rot3(self._line_u[self._u_row[key]])
 
     def atRot2(self, key: int) -> gtsam.Rot2:  # noqa: N802 - gtsam.Values' name
+        """Return the W of a line's W key."""
         c, s = self._line_w[self._w_row[key]]
         return gtsam.Rot2.fromCosSin(float(c), float(s))
 
@@ -219,7 +223,7 @@ class _Keys:
 
 def apply_delta(builder: GraphBuilder, delta: FrameDelta,
                 keys: _Keys | None = None) -> EstimateArrays:
-    """The recording's side: bring the mirror ``builder`` up to ``delta``; returns the estimate."""
+    """Bring the mirror ``builder`` up to ``delta`` (the recording's side); return the estimate."""
     for f, stamp, pose in delta.new_frames:
         builder._frame_row[f] = len(builder.frames)
         builder.frames.append(f)
@@ -253,7 +257,7 @@ class _Setup:
 
 
 def _record(setup: _Setup, receive: Callable[[], object]) -> tuple[str, object]:
-    """The recording process: log every :class:`FrameDelta`, then the final state.
+    """Run the recording process: log every :class:`FrameDelta`, then the final state.
 
     ``receive()`` returns the next item (``None``: the replay's process is gone). Returns
     ``("done", counters)``, ``("aborted", {})`` or ``("error", traceback)``.
