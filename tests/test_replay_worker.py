@@ -5,7 +5,7 @@ same tracks (observations, states, track states), frames, guesses, anchors and e
 builder it mirrors (read off that builder, not off the deltas); a recording made with the
 recording process holds the same rows as one made in the replay's process alone (read back
 with ``rerun.chunk.RrdReader``); a failing recording process raises in the replay's process
-and leaves the target untouched.
+and leaves the target untouched (a failing replay: ``tests/test_visualization.py``).
 """
 
 from __future__ import annotations
@@ -149,22 +149,6 @@ def test_a_failing_recording_process_raises_and_leaves_no_file(gated_log, tmp_pa
     with pytest.raises(LineBackendError, match="does not exist"):
         process.finish("anything")
     assert not missing.parent.exists()
-
-
-def test_a_failed_parallel_replay_leaves_the_target_untouched(gated_log, tmp_path):
-    path = tmp_path / "keep.rrd"
-    path.write_bytes(b"old")
-
-    def boom(frame, runner):
-        if frame == 5:
-            raise RuntimeError("stop")
-
-    with pytest.raises(RuntimeError, match="stop"):
-        with viz.RerunRecorder(path) as recorder:
-            viz.replay_isam(gated_log.header, gated_log.frames, recorder, on_step=boom,
-                            parallel=True)
-    assert path.read_bytes() == b"old"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.rrd"]
 
 
 def test_a_spawned_or_used_recorder_is_not_handed_over(tmp_path):

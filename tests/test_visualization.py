@@ -796,7 +796,8 @@ def test_add_recording_arguments():
 # --------------------------------------------------------------------------- robustness
 
 
-def test_a_failed_replay_leaves_the_target_untouched(noisy_log, tmp_path):
+@pytest.mark.parametrize("parallel", [False, True], ids=["one_process", "recording_process"])
+def test_a_failed_replay_leaves_the_target_untouched(noisy_log, tmp_path, parallel):
     path = tmp_path / "keep.rrd"
     path.write_bytes(b"old")
 
@@ -806,7 +807,8 @@ def test_a_failed_replay_leaves_the_target_untouched(noisy_log, tmp_path):
 
     with pytest.raises(RuntimeError, match="stop"):
         with viz.RerunRecorder(path) as recorder:
-            viz.replay_isam(noisy_log.header, noisy_log.frames, recorder, on_step=boom)
+            viz.replay_isam(noisy_log.header, noisy_log.frames, recorder, on_step=boom,
+                            parallel=parallel)
     assert path.read_bytes() == b"old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.rrd"]
 
