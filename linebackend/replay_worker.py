@@ -48,8 +48,11 @@ from linebackend.graph import GraphBuilder, GraphConfig
 from linebackend.tracks import ObservationState, TrackState
 from linebackend.types import Frame, GroundTruth, SegmentLogHeader
 
-#: Frames the queue to the recording process holds before the replay's process waits.
-QUEUE_FRAMES = 32
+#: Frames the queue to the recording process holds before the replay's process waits: enough
+#: for the frames made while the recording process starts (~1.5 s of imports; at 32 the
+#: replay's process waited 1.0 s of a 500-frame replay, at 256 0.06 s); each holds 96 bytes
+#: per pose: at most 50 MB at 4000 frames.
+QUEUE_FRAMES = 128
 #: Seconds between checks that the other process is still alive while waiting on it.
 POLL_S = 1.0
 
