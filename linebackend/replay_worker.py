@@ -384,7 +384,7 @@ class RecordingProcess:
     def finish(self, final) -> dict:
         """Send the final state, wait until the recording is in place; returns its counters."""
         self.send(final)
-        self._queue.put(_ABORT)  # ends the sender: the pipe is closed after the final state
+        self.send(_ABORT)  # ends the sender: the pipe is closed after the final state
         kind, detail = self._outcome()
         if kind != "done":
             raise LineBackendError(f"the replay's recording process failed ({kind}):\n{detail}")
