@@ -723,6 +723,28 @@ class GraphBuilder:
             add(FactorKind.GAUGE, gtsam.PriorFactorPose3(key, guess, self.gauge_noise))
         return records, guess, dead_reckoned
 
+    def register_frame(self, frame: int, stamp: float, world_T_camera_guess: gtsam.Pose3) -> None:
+        """Append ``frame`` to :attr:`frames` with its stamp and initial guess (T_world_camera).
+
+        Part of :meth:`add_frame`; alone, for a mirror of another builder
+        (:mod:`linebackend.replay_worker`), which adds no factors.
+        """
+        self._frame_row[frame] = len(self.frames)
+        self.frames.append(frame)
+        self.stamps[frame] = stamp
+        self.initial_poses[frame] = world_T_camera_guess
+
+    def estimate_frames(self, values: gtsam.Values, poses: int) -> list[int]:
+        """Return the frames whose poses are in ``values``, in frame (= key) order.
+
+        ``poses``: how many poses ``values`` holds (``extractPose3``); raises when not all of
+        them are ours.
+        """
+        frames = sorted(f for f in self.frames if values.exists(pose_key(f)))
+        if len(frames) != poses:
+            raise InputError("the estimate holds poses of unknown frames")
+        return frames
+
     def add_frame(self, frame: Frame, estimate: gtsam.Values | None = None) -> GraphIncrement:
         """Add one frame: its pose (value + motion factors), its observations, new landmarks.
 
@@ -735,10 +757,7 @@ class GraphBuilder:
             raise InputError(f"frame {f} repeated (frames must come in strictly increasing order)")
         records, guess, dead_reckoned = self._motion_factors(frame, estimate)
         values.insert(pose_key(f), guess)
-        self._frame_row[f] = len(self.frames)
-        self.frames.append(f)
-        self.stamps[f] = float(frame.stamp)
-        self.initial_poses[f] = dead_reckoned
+        self.register_frame(f, float(frame.stamp), dead_reckoned)
 
         # Observations, grouped by track id (a frame may hold several segments of one id).
         rows = getattr(frame, "rows", None)

@@ -110,10 +110,8 @@ class BuilderMirror:
         self._frames_sent = len(builder.frames)
         poses = gtsam.utilities.extractPose3(values)
         if len(poses) != len(self._pose_frames):
-            self._pose_frames = np.array(
-                sorted(f for f in builder.frames if values.exists(pose_key(f))), dtype=np.int64)
-            if len(poses) != len(self._pose_frames):
-                raise LineBackendError("the estimate holds poses of unknown frames")
+            self._pose_frames = np.array(builder.estimate_frames(values, len(poses)),
+                                         dtype=np.int64)
         tracks = []
         for line_id in builder.tracks.take_changed():
             track = builder.tracks[line_id]
@@ -227,11 +225,8 @@ class _Keys:
 def apply_delta(builder: GraphBuilder, delta: FrameDelta,
                 keys: _Keys | None = None) -> EstimateArrays:
     """Bring the mirror ``builder`` up to ``delta`` (the recording's side); return the estimate."""
-    for f, stamp, pose in delta.new_frames:
-        builder._frame_row[f] = len(builder.frames)
-        builder.frames.append(f)
-        builder.stamps[f] = stamp
-        builder.initial_poses[f] = gtsam.Pose3(pose)
+    for f, stamp, world_T_camera_guess in delta.new_frames:
+        builder.register_frame(f, stamp, gtsam.Pose3(world_T_camera_guess))
     book = builder.tracks
     for change in delta.tracks:
         for frame, row, segment in zip(change.frames.tolist(), change.rows.tolist(),

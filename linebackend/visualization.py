@@ -1477,11 +1477,8 @@ class IncrementalMap:
             return np.array(self._frames, dtype=np.int64), rows
         poses = gtsam.utilities.extractPose3(values)
         if len(poses) != len(self._frames):
-            frames = sorted(f for f in self.builder.frames if values.exists(pose_key(f)))
-            if len(frames) != len(poses):
-                raise LineBackendError("the estimate holds poses of unknown frames")
-            self._frames = frames
-            self._row_of = {f: k for k, f in enumerate(frames)}
+            self._frames = self.builder.estimate_frames(values, len(poses))
+            self._row_of = {f: k for k, f in enumerate(self._frames)}
         return np.array(self._frames, dtype=np.int64), poses
 
     def snapshot(self, values: gtsam.Values) -> MapSnapshot:
@@ -1784,18 +1781,14 @@ def log_final_state(recorder: RerunRecorder, final: FinalState, colouring: LineC
                     groundtruth: GroundTruth | None) -> None:
     """Log :class:`FinalState` (every change: the map is logged whole)."""
     recorder.set_frame(final.frame)
-    recorder.log_map(final.snapshot, colouring, groundtruth)
-    recorder.log_odometry(final.odometry_world)
-    _log_counts(recorder, final.snapshot)
-    if groundtruth is not None:
-        recorder.log_accuracy(final.snapshot, groundtruth)
+    _log_state(recorder, final.snapshot, final.odometry_world, colouring, groundtruth)
     recorder.log_scalar("outliers", final.outliers_removed)
     recorder.log_image(final.image)
 
 
-def _log_state(recorder, builder, snapshot, colouring, groundtruth) -> None:
+def _log_state(recorder, snapshot, odometry_world, colouring, groundtruth) -> None:
     recorder.log_map(snapshot, colouring, groundtruth)
-    recorder.log_odometry(_odometry_positions(builder))
+    recorder.log_odometry(odometry_world)
     _log_counts(recorder, snapshot)
     if groundtruth is not None:
         recorder.log_accuracy(snapshot, groundtruth)
@@ -1852,7 +1845,7 @@ def replay_batch(
         iteration = len(logged)
         recorder.set_iteration(iteration)
         snapshot = snapshot_from_values(builder, current)
-        _log_state(recorder, builder, snapshot, colouring, groundtruth)
+        _log_state(recorder, snapshot, _odometry_positions(builder), colouring, groundtruth)
         recorder.log_scalar("cost", active_graph(builder).error(current))
         if snapshot.world_T_camera:
             recorder.log_camera(snapshot.world_T_camera[-1])
