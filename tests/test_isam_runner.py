@@ -274,3 +274,98 @@ def test_removal_params_order_only_new_factors_last_and_remove_the_same_factors(
     assert groups.size() == 2
     assert groups.at(gtsam.symbol("x", 7)) == 1 and groups.at(gtsam.symbol("x", 8)) == 1
     assert removal_update_params(gtsam.NonlinearFactorGraph(), [1]).constrainedKeys.empty()
+
+
+def test_frame_params_leave_old_poses_to_colamd_and_give_the_same_estimate():
+    # A frame update that admits a landmark with its history (factors on every second pose of
+    # frames 150-300 of a 300-pose chain, which another landmark has seen too): GTSAM's default
+    # orders all those poses last, and eliminating the other landmark before them joins them
+    # into one dense root clique, which the next frame re-eliminates again;
+    # frame_update_params orders only the new landmark and the recent poses last. The same
+    # linear system, so the same estimate; a far smaller tree, and the next frame
+    # re-eliminates a fraction of the variables.
+    from linebackend.isam import frame_update_params
+
+    odometry = gtsam.noiseModel.Isotropic.Sigma(6, 0.1)
+    ranged = gtsam.noiseModel.Isotropic.Sigma(1, 0.1)
+    step = gtsam.Pose3(gtsam.Rot3.Rz(0.01), gtsam.Point3(1.0, 0.0, 0.0))  # an arc
+
+    poses = [gtsam.Pose3()]
+    for _ in range(301):
+        poses.append(poses[-1].compose(step))
+
+    def pose(i):
+        return poses[i]
+
+    def frame(isam, i, extra=None, params_of=None):
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        key = gtsam.symbol("x", i)
+        values.insert(key, pose(i))
+        if i == 0:
+            graph.add(gtsam.PriorFactorPose3(key, pose(0), odometry))
+        else:
+            graph.add(gtsam.BetweenFactorPose3(gtsam.symbol("x", i - 1), key, step, odometry))
+        if extra is not None:
+            extra(graph, values)
+        if params_of is None:
+            return isam.update(graph, values)
+        return isam.update(graph, values, params_of(graph))
+
+    point_key, point = gtsam.symbol("s", 0), gtsam.Point3(150.0, 20.0, 3.0)
+    seen_key, seen = gtsam.symbol("m", 0), gtsam.Point3(180.0, -10.0, -2.0)
+
+    def ranges(graph, frames, key, position):
+        for i in frames:
+            graph.add(gtsam.RangeFactor3D(gtsam.symbol("x", i), key,
+                                          float(np.linalg.norm(position - pose(i).translation())),
+                                          ranged))
+
+    def seen_from(i):
+        def add(graph, values):
+            if i == 150:
+                values.insert(seen_key, seen)
+                graph.add(gtsam.PriorFactorPoint3(seen_key, seen,
+                                                  gtsam.noiseModel.Isotropic.Sigma(3, 10.0)))
+            ranges(graph, [i], seen_key, seen)
+        return add
+
+    def landmark(graph, values):
+        values.insert(point_key, point)
+        ranges(graph, range(150, 301, 2), point_key, point)
+
+    def run(params_of):
+        params = gtsam.ISAM2Params()
+        params.relinearizeSkip = 1
+        isam = gtsam.ISAM2(params)
+        for i in range(300):
+            frame(isam, i, seen_from(i) if 150 <= i < 295 else None)
+        frame(isam, 300, landmark, params_of)
+        nnz = isam.treeNnz()
+        nxt = frame(isam, 301, None, params_of)
+        return isam, nnz, nxt.getVariablesReeliminated()
+
+    recent = {gtsam.symbol("x", 299), gtsam.symbol("x", 300)}
+    default, default_nnz, default_next = run(None)
+    ours, ours_nnz, ours_next = run(lambda graph: frame_update_params(graph, [], recent))
+    assert ours_nnz < 0.5 * default_nnz
+    assert ours_next < 0.5 * default_next
+    a, b = default.calculateEstimate(), ours.calculateEstimate()
+    for i in range(302):
+        key = gtsam.symbol("x", i)
+        assert a.atPose3(key).equals(b.atPose3(key), 1e-6)
+    for key in (point_key, seen_key):
+        np.testing.assert_allclose(a.atPoint3(key), b.atPoint3(key), atol=1e-6)
+
+    # the constrained keys: everything but the old poses; none on a usual frame (default)
+    graph = gtsam.NonlinearFactorGraph()
+    landmark(graph, gtsam.Values())
+    params = frame_update_params(graph, [4, 9], recent)
+    assert list(params.removeFactorIndices) == [4, 9]
+    groups = params.constrainedKeys
+    assert groups.size() == 2
+    assert groups.at(point_key) == 1 and groups.at(gtsam.symbol("x", 300)) == 1
+    usual = gtsam.NonlinearFactorGraph()
+    usual.add(gtsam.BetweenFactorPose3(gtsam.symbol("x", 299), gtsam.symbol("x", 300), step,
+                                       odometry))
+    usual.add(gtsam.RangeFactor3D(gtsam.symbol("x", 300), point_key, 1.0, ranged))
+    assert frame_update_params(usual, [1], recent) is None
