@@ -77,6 +77,7 @@ factors on checked variables return their rows directly.
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 from collections.abc import Sequence
 
@@ -424,6 +425,7 @@ class LineReprojectionBatch:
         # one conversion more, so not at the first use). None: not linearised since computed;
         # False: once.
         self._jacobians: list[gtsam.JacobianVector | bool | None] = []
+        self._evaluate = None  # the factors' shared callback (see _evaluate_function)
 
     def __len__(self) -> int:
         return self._f_pose.size
@@ -508,9 +510,12 @@ class LineReprojectionBatch:
         else:
             self._rows.append(tuple(arr.view[index] for arr in results))
         self._jacobians.append(None)
+        evaluate = self._evaluate
+        if evaluate is None:
+            evaluate = self._evaluate = self._evaluate_function()
         return gtsam.CustomFactor(noise_model, [pose_key, u_key, w_key],
-                                  self._callback(index, pose_key, u_key, w_key,
-                                                 pose_slot, line_slot))
+                                  functools.partial(evaluate, index, pose_slot, line_slot,
+                                                    pose_key, u_key, w_key))
 
     def deactivate(self, index: int) -> None:
         """Skip factor ``index`` (creation order) in refreshes, e.g. after removing it from iSAM2.
@@ -553,7 +558,10 @@ class LineReprojectionBatch:
 
     # -- evaluation -----------------------------------------------------------------------------
 
-    def _callback(self, index, pose_key, u_key, w_key, pose_slot, line_slot):
+    def _evaluate_function(self):
+        # The callback of every factor of the batch, called through a functools.partial that
+        # holds the factor's index, slots and keys: one closure per batch, not one per factor
+        # (a closure per factor kept 18 cells alive, ~0.9 KB per observation).
         # The hot path of every linearisation: keep it to list lookups and the exact checks.
         refresh = self._refresh
         level, rows, jacobians = self._level, self._rows, self._jacobians
@@ -563,7 +571,8 @@ class LineReprojectionBatch:
         session, pose_verified, line_verified = self._session, self._pose_verified, \
             self._line_verified
 
-        def evaluate(this, values, H):  # noqa: ARG001 - signature fixed by gtsam.CustomFactor
+        def evaluate(index, pose_slot, line_slot, pose_key, u_key, w_key,
+                     this, values, H):  # noqa: ARG001 - gtsam.CustomFactor's (this, values, H)
             frozen = values is session[0]
             if (frozen and level[index] and pose_verified[pose_slot] == session[1]
                     and line_verified[line_slot] == session[1]):
