@@ -415,9 +415,11 @@ class LineReprojectionBatch:
         self._J_pose = _GrowingArray((RESIDUAL_DIM, POSE_DOF))
         self._J_u = _GrowingArray((RESIDUAL_DIM, ROT3_DOF))
         self._J_w = _GrowingArray((RESIDUAL_DIM, ROT2_DOF))
-        # Per factor, views (error, e_D_pose, e_D_U, e_D_W) into the result arrays: a list lookup
-        # is cheaper than numpy indexing in the per-factor callback. Rebuilt when arrays grow.
-        self._rows: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        # Per factor, a view of its error row in the result array: a list lookup is cheaper
+        # than numpy indexing in the per-factor callback. Rebuilt when the arrays grow. (The
+        # Jacobians' views are made when handed over, once per computation: four views and a
+        # tuple per factor kept ~0.5 KB per observation alive.)
+        self._rows: list[np.ndarray] = []
         # Per factor, its Jacobians as a gtsam.JacobianVector (C++ matrices), made when a factor
         # is linearised a second time at the same rows: handing GTSAM ``H[:] = jacobians``
         # copies in C++, where ``H[0], H[1], H[2] = ...`` converts three numpy arrays (measured:
@@ -506,9 +508,9 @@ class LineReprojectionBatch:
         for arr in results:
             arr.append(0.0)
         if len(self._e._data) != capacity:  # reallocated: every view is stale
-            self._rows[:] = zip(*(arr.view for arr in results))
+            self._rows[:] = self._e.view
         else:
-            self._rows.append(tuple(arr.view[index] for arr in results))
+            self._rows.append(self._e.view[index])
         self._jacobians.append(None)
         evaluate = self._evaluate
         if evaluate is None:
@@ -565,6 +567,7 @@ class LineReprojectionBatch:
         # The hot path of every linearisation: keep it to list lookups and the exact checks.
         refresh = self._refresh
         level, rows, jacobians = self._level, self._rows, self._jacobians
+        J_pose, J_u, J_w = self._J_pose, self._J_u, self._J_w  # noqa: N806 - e_D_* arrays
         pose_obj, u_obj, w_obj = self._pose_obj, self._u_obj, self._w_obj
         linearisations = self._linearisations
         make_jacobians = gtsam.JacobianVector
@@ -589,20 +592,22 @@ class LineReprojectionBatch:
             if H is None:  # error only
                 if not cached:
                     refresh(values, _ERROR, index)
-                return rows[index][0]
+                return rows[index]
             linearisations[0] += 1
             if not (cached and level[index] == _JACOBIANS):
                 refresh(values, _JACOBIANS, index)
-            row = rows[index]
             matrices = jacobians[index]
             if matrices is None:  # first linearisation since computed: three conversions
                 jacobians[index] = False
-                _, H[0], H[1], H[2] = row
+                H[0] = J_pose._data[index]
+                H[1] = J_u._data[index]
+                H[2] = J_w._data[index]
             else:
                 if matrices is False:  # linearised again at these rows: keep them in C++
-                    matrices = jacobians[index] = make_jacobians(row[1:])
+                    matrices = jacobians[index] = make_jacobians(
+                        [J_pose._data[index], J_u._data[index], J_w._data[index]])
                 H[:] = matrices  # the three Jacobians, copied in C++
-            return row[0]
+            return rows[index]
 
         return evaluate
 

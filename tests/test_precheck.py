@@ -82,8 +82,10 @@ def test_precheck_many_gives_triangulate_lines_early_failures(attempts):
                 early_seen += 1
                 assert got is not None and got.status is reference.status
                 assert got.max_plane_angle_deg == reference.max_plane_angle_deg
-                np.testing.assert_allclose(got.direction, reference.direction, atol=1e-6)
-                np.testing.assert_allclose(got.moment, reference.moment, atol=1e-6)
+                # a line is (d, m) up to a common sign: the eigenvector's sign is free
+                sign = 1.0 if float(np.dot(got.direction, reference.direction)) >= 0 else -1.0
+                np.testing.assert_allclose(sign * got.direction, reference.direction, atol=1e-6)
+                np.testing.assert_allclose(sign * got.moment, reference.moment, atol=1e-6)
             else:
                 passed_seen += 1
                 assert got is None
