@@ -333,8 +333,9 @@ def frame_update_params(graph: gtsam.NonlinearFactorGraph, removals: list[int],
     (measured, growing warehouse 1000 frames: one landmark of 195 observations at frame 912
     grew the process by 117 MB and made the next four updates 0.1 s each instead of 4 ms).
     Here the old poses are ordered by COLAMD like the rest, the lines and ``recent_poses``
-    (the new frame's pose and the one before it) last. ``None`` when no new or removed factor
-    is on an old pose: GTSAM's default, the same update as before.
+    (the new frame's pose and the one before it) last; the keys of the removed factors
+    (``removals``, removed in the same update) are not forced last either. ``None`` when no
+    new factor is on an old pose: GTSAM's default, the same update as before.
     """
     constrained = []
     old = False
