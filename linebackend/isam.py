@@ -52,14 +52,8 @@ import gtsam
 import numpy as np
 
 from linebackend.errors import LineBackendError
-from linebackend.factors.keys import (
-    POSE_SYMBOL,
-    copy_value,
-    line_u_key,
-    line_w_key,
-    pose_key,
-    values_subset,
-)
+from linebackend.factors import keys as key_scheme
+from linebackend.factors.keys import copy_value, line_u_key, line_w_key, pose_key, values_subset
 from linebackend.graph import (
     CHI2_2DOF,
     GraphBuilder,
@@ -340,7 +334,7 @@ def frame_update_params(graph: gtsam.NonlinearFactorGraph, removals: list[int],
     constrained = []
     old = False
     for key in graph.keyVector():
-        if chr(gtsam.Symbol(key).chr()) == POSE_SYMBOL and key not in recent_poses:
+        if chr(gtsam.Symbol(key).chr()) == key_scheme.POSE_SYMBOL and key not in recent_poses:
             old = True
         else:
             constrained.append(key)
