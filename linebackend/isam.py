@@ -302,13 +302,19 @@ def removal_update_params(graph: gtsam.NonlinearFactorGraph,
     step allocated more than 20 GB and was killed). Here only the new factors' keys go last
     (none for a removal-only update: plain COLAMD). Used for the removal-only updates that
     apply a gate's demotions (:meth:`IsamRunner._flush_removals`); the frame updates keep
-    GTSAM's default (with it on them too, the growing 1000-frame log's online estimate took
-    another path and its final convergence 6.5 → 31 s; 360 and 500 frames: the same maps).
+    GTSAM's default or take :func:`frame_update_params` (with this on them too, the growing
+    1000-frame log's online estimate took another path and its final convergence 6.5 → 31 s;
+    360 and 500 frames: the same maps).
     """
+    return _constrained_update_params(removals, graph.keyVector())
+
+
+def _constrained_update_params(removals: list[int], last_keys) -> gtsam.ISAM2UpdateParams:
+    """``ISAM2UpdateParams`` removing ``removals`` with exactly ``last_keys`` ordered last."""
     params = gtsam.ISAM2UpdateParams()
     params.removeFactorIndices = [int(i) for i in removals]
     groups = gtsam.KeyGroupMap()
-    for key in graph.keyVector():
+    for key in last_keys:
         groups.insert2(key, 1)
     params.constrainedKeys = groups
     return params
@@ -340,13 +346,7 @@ def frame_update_params(graph: gtsam.NonlinearFactorGraph, removals: list[int],
             constrained.append(key)
     if not old:
         return None
-    params = gtsam.ISAM2UpdateParams()
-    params.removeFactorIndices = [int(i) for i in removals]
-    groups = gtsam.KeyGroupMap()
-    for key in constrained:
-        groups.insert2(key, 1)
-    params.constrainedKeys = groups
-    return params
+    return _constrained_update_params(removals, constrained)
 
 
 class IsamRunner:
