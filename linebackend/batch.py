@@ -7,7 +7,9 @@ Conventions: poses ``gtsam.Pose3`` T_world_camera (right perturbation, ξ = [ω,
 from given initial values (the iSAM2 estimate, or the pose guesses plus triangulation), then
 applies the same χ² gate as the iSAM2 runner (``|e|²/σ² > outlier_chi2`` removes an
 observation, ``< readmit_chi2`` readmits a removed or triangulation-rejected one) and
-re-optimises, for at most ``outlier_rounds`` rounds or until nothing changes; then at most
+re-optimises, for at most ``outlier_rounds`` rounds or until nothing changes (a round after the
+second whose gate changed almost nothing refines only the landmarks it changed:
+``local_round_fraction``, as the iSAM2 mode's final rounds); then at most
 ``pose_steps`` undamped Gauss–Newton steps, each followed by every landmark refined alone
 (:func:`~linebackend.graph.gauss_newton_pose_steps`; σ > 0 logs, poses not fixed). With
 ``fix_poses`` every pose gets a prior of σ = ``fixed_pose_sigma`` (1e-9 rad / m) at its initial
@@ -75,6 +77,16 @@ class BatchConfig:
     outlier_rounds: int = 2
     outlier_chi2: float = CHI2_2DOF[0.999]
     readmit_chi2: float = CHI2_2DOF[0.99]
+    #: A round after the second whose preceding gate changed at most this fraction of the
+    #: active line observations (removed or readmitted) and added or moved no landmark refines
+    #: only the landmarks whose observations changed, alone at the round's poses
+    #: (:meth:`GraphBuilder.refine_landmarks_at_poses`: the cost never rises), instead of a
+    #: whole-graph LM — as the iSAM2 mode's ``final_local_round_fraction``; the pose steps at the
+    #: end (``pose_steps``) let the poses follow. ``None``: every round is a whole-graph LM. Not
+    #: on a log weighted with the tiny σ floor (σ = 0). Measured, growing warehouse 500 frames:
+    #: the third round (one readmission of 11.7 k observations) took a whole LM of 0.29 s of the
+    #: batch's 2.6 s.
+    local_round_fraction: float | None = 1e-3
     fix_poses: bool = False
     fixed_pose_sigma: float = 1e-9
     covariances: bool = False
@@ -96,6 +108,8 @@ class BatchResult:
     landmarks_reseated: int = 0
     #: Gauss–Newton pose steps kept after the last round (``BatchConfig.pose_steps``)
     pose_steps: int = 0
+    #: rounds that refined only the landmarks the gate changed (``local_round_fraction``)
+    local_rounds: int = 0
     pose_covariances: dict[int, np.ndarray] = field(default_factory=dict)
     line_covariances: dict[int, np.ndarray] = field(default_factory=dict)
     seconds: float = 0.0
@@ -157,6 +171,50 @@ def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, fra
     return result.values, result.iterations
 
 
+def _pose_priors(builder: GraphBuilder, initial: gtsam.Values, values: gtsam.Values,
+                 config: BatchConfig) -> gtsam.NonlinearFactorGraph:
+    """With ``fix_poses``: a prior (σ = ``fixed_pose_sigma``) at ``initial`` on every pose of
+    ``values``; else an empty graph."""
+    priors = gtsam.NonlinearFactorGraph()
+    if config.fix_poses:
+        noise = gtsam.noiseModel.Isotropic.Sigma(POSE_DOF, config.fixed_pose_sigma)
+        for f in builder.frames:
+            key = pose_key(f)
+            if values.exists(key):
+                priors.add(gtsam.PriorFactorPose3(key, initial.atPose3(key), noise))
+    return priors
+
+
+def _local_round_lines(builder: GraphBuilder, before: np.ndarray,
+                       fraction: float | None) -> list[int] | None:
+    """The landmarks of a local round after a gate, or ``None`` (a whole-graph round).
+
+    ``before``: the active line records before the gate. ``None`` when the gate changed more
+    than ``fraction`` of them or ``fraction`` is ``None`` (see ``BatchConfig.local_round_fraction``).
+    """
+    if fraction is None:
+        return None
+    after = builder.active_line_records()
+    changed = np.setxor1d(before, after, assume_unique=True)
+    if len(changed) > fraction * max(len(before), 1):
+        return None
+    lines = set(builder.landmarks())
+    return sorted(j for j in set(builder.record_line_ids(changed).tolist()) if j in lines)
+
+
+def _refine_locally(builder: GraphBuilder, values: gtsam.Values,
+                    line_ids: list[int]) -> gtsam.Values:
+    """``values`` with ``line_ids`` refined alone at its poses (a local round)."""
+    refined = builder.refine_landmarks_at_poses(values, line_ids)
+    if not refined:
+        return values
+    estimate = gtsam.Values(values)
+    for line_id, (U, W) in refined.items():  # noqa: N806
+        estimate.update(line_u_key(line_id), U)
+        estimate.update(line_w_key(line_id), W)
+    return estimate
+
+
 def _gate(
     builder: GraphBuilder, estimate: gtsam.Values, config: BatchConfig
 ) -> tuple[int, int, int]:
@@ -205,28 +263,33 @@ def run_batch(
     costs: list[float] = []
     estimate = initial
     iterations = 0
-    removed = readmitted = demoted = reseated = 0
+    removed = readmitted = demoted = reseated = local_rounds = 0
     initial_error = None
+    stiff = builder.pixel_sigma < builder.gate_sigma
+    local: list[int] | None = None  # the landmarks of a local round (None: whole graph)
     for round_index in range(config.outlier_rounds + 1):
         graph = active_graph(builder)
         values = values_subset(estimate, graph.keyVector())
-        priors = gtsam.NonlinearFactorGraph()
-        if config.fix_poses:
-            noise = gtsam.noiseModel.Isotropic.Sigma(POSE_DOF, config.fixed_pose_sigma)
-            for f in builder.frames:
-                key = pose_key(f)
-                if values.exists(key):
-                    priors.add(gtsam.PriorFactorPose3(key, initial.atPose3(key), noise))
-            graph.push_back(priors)
+        priors = _pose_priors(builder, initial, values, config)
+        graph.push_back(priors)
+        error_of = builder.graph_error_function(priors)
         if initial_error is None:
-            initial_error = float(graph.error(values))
+            initial_error = error_of(values)
             costs.append(initial_error)
-        estimate, its = _optimise(
-            graph, values, config, costs, on_iteration, builder.batch.frozen, builder.frames,
-            builder.landmarks(), error_of=builder.graph_error_function(priors), builder=builder)
-        iterations += its
+        if local is None:
+            estimate, its = _optimise(
+                graph, values, config, costs, on_iteration, builder.batch.frozen, builder.frames,
+                builder.landmarks(), error_of=error_of, builder=builder)
+            iterations += its
+        else:
+            estimate = _refine_locally(builder, values, local)
+            local_rounds += 1
+            costs.append(error_of(estimate))
+            if on_iteration is not None:
+                on_iteration(estimate)
         if round_index == config.outlier_rounds:
             break
+        before = builder.active_line_records()
         r, a, d = _gate(builder, estimate, config)
         removed, readmitted, demoted = removed + r, readmitted + a, demoted + d
         added = 0
@@ -245,7 +308,8 @@ def run_batch(
                 estimate.insert(new_values)
         if r == 0 and a == 0 and added == 0:
             break
-    stiff = builder.pixel_sigma < builder.gate_sigma
+        local = (None if added or round_index == 0 or stiff
+                 else _local_round_lines(builder, before, config.local_round_fraction))
     if config.pose_steps > 0 and not config.fix_poses and not stiff:
         graph = active_graph(builder)
         error_of = builder.graph_error_function()
@@ -264,13 +328,14 @@ def run_batch(
         estimate=estimate,
         iterations=iterations,
         initial_error=float(initial_error),
-        final_error=float(active_graph(builder).error(estimate)),
+        final_error=builder.graph_error_function()(estimate),  # the active graph's (no priors)
         iteration_costs=costs,
         outliers_removed=removed,
         readmitted=readmitted,
         landmarks_demoted=demoted,
         landmarks_reseated=reseated,
         pose_steps=pose_steps,
+        local_rounds=local_rounds,
     )
     if config.covariances:
         t0 = time.perf_counter()

@@ -519,7 +519,8 @@ def refine_frames(
     if odometry_only:
         final_cost = math.nan
     else:
-        final_cost = float(active_graph(builder).error(estimate))
+        # graph.error of the active graph, the line factors in one numpy pass
+        final_cost = builder.graph_error_function()(estimate)
     # Every track ends somewhere: the pending ones get a line-only estimate at the final poses
     # where their views support one (with its uncertainty and quality flag), else a reason.
     line_only = builder.line_only_estimates(estimate)

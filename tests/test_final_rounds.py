@@ -38,6 +38,17 @@ def _run(log, config: IsamConfig) -> tuple[GraphBuilder, IsamRunner]:
     return builder, runner
 
 
+def _online(log) -> tuple[GraphBuilder, gtsam.Values]:
+    """The online pass of the batch mode (``refine --mode batch``): frame steps, hand-over."""
+    builder = GraphBuilder(log.header)
+    runner = IsamRunner(builder, IsamConfig())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for frame in log.frames:
+            runner.step(frame)
+    return builder, runner.hand_over()
+
+
 def _scaled(builder: GraphBuilder, values: gtsam.Values, scale: float) -> gtsam.Values:
     """``values`` with the whole map scaled by ``scale`` about the first camera's centre."""
     out = gtsam.Values(values)
@@ -165,3 +176,61 @@ def test_batch_pose_steps_after_a_short_lm_reach_the_optimum(log):
     on = np.abs(_positions(builder, with_steps.estimate) - _positions(builder, optimum)).max()
     assert on < 0.5 * off
     assert with_steps.final_error < without.final_error
+
+
+def test_batch_local_rounds_refine_exactly_the_landmarks_the_gate_changed(log, monkeypatch):
+    import linebackend.batch as batch
+
+    builder, start = _online(log)
+    seen: list[tuple[set[int], list[int]]] = []
+    states: dict[int, tuple] = {}
+    original_gate, original_local = batch._gate, batch._refine_locally
+
+    def snapshot():
+        lines = set(builder.landmarks())
+        return {j: tuple(t.states) for j, t in builder.tracks.items() if j in lines}
+
+    def gate(b, estimate, config):
+        states.clear()
+        states.update(snapshot())
+        return original_gate(b, estimate, config)
+
+    def local(b, values, line_ids):
+        after = snapshot()
+        changed = {j for j, before in states.items() if j in after and
+                   [s is ObservationState.ACTIVE for s in before]
+                   != [s is ObservationState.ACTIVE for s in after[j][: len(before)]]}
+        seen.append((changed, list(line_ids)))
+        refined = original_local(b, values, line_ids)
+        # the landmarks refined alone never raise the graph's cost
+        error_of = b.graph_error_function()
+        assert error_of(refined) <= error_of(values) + 1e-9
+        return refined
+
+    monkeypatch.setattr(batch, "_gate", gate)
+    monkeypatch.setattr(batch, "_refine_locally", local)
+    result = batch.run_batch(builder, start,
+                             batch.BatchConfig(local_round_fraction=1.0, outlier_rounds=4),
+                             after_first_round=lambda e: builder.initialise_remaining(e).values)
+    assert result.local_rounds >= 1 and len(seen) == result.local_rounds
+    for changed, line_ids in seen:
+        assert set(line_ids) == changed and changed
+    # the end is the whole-graph optimum within the tolerance
+    graph = batch.active_graph(builder)
+    tight = levenberg_marquardt(graph, result.estimate,
+                                LMParams(max_iterations=50, absolute_error_tol=1e-4,
+                                         relative_error_tol=1e-12, diagonal_damping=True,
+                                         lambda_schedule="nielsen"),
+                                frozen=builder.batch.frozen)
+    assert result.final_error == pytest.approx(float(graph.error(result.estimate)))
+    assert result.final_error - tight.error <= batch.BatchConfig().absolute_error_tol
+
+
+def test_batch_no_local_round_when_off_or_when_the_gate_changed_much(log):
+    from linebackend.batch import BatchConfig, run_batch
+
+    for fraction in (None, 1e-9):
+        builder, start = _online(log)
+        result = run_batch(builder, start,
+                           BatchConfig(local_round_fraction=fraction, outlier_rounds=4))
+        assert result.local_rounds == 0
