@@ -17,29 +17,40 @@ POSE_SYMBOL = "x"
 LINE_U_SYMBOL = "u"
 LINE_W_SYMBOL = "w"
 
-_MAX_INDEX = 2**56
+_INDEX_BITS = 56
+_MAX_INDEX = 2**_INDEX_BITS
+# gtsam.symbol(c, j) is (ord(c) << 56) | j: the keys are made in Python (a pybind11 call per key
+# was ~1 µs, a million of them in a 2000-frame refine; tests/test_packaging.py checks the bits)
+_POSE_BASE = ord(POSE_SYMBOL) << _INDEX_BITS
+_LINE_U_BASE = ord(LINE_U_SYMBOL) << _INDEX_BITS
+_LINE_W_BASE = ord(LINE_W_SYMBOL) << _INDEX_BITS
 
 
 def _index(value: int, what: str) -> int:
-    index = int(value)
+    if type(value) is int and 0 <= value < _MAX_INDEX:
+        return value
+    try:
+        index = int(value)
+    except (TypeError, ValueError, OverflowError):  # NaN, ∞, not a number
+        index = -1
     if index != value or not 0 <= index < _MAX_INDEX:
         raise ValueError(f"{what} must be an integer in [0, 2**56), got {value!r}")
     return index
 
 
 def pose_key(frame: int) -> int:
-    """Key of the ``gtsam.Pose3`` T_world_camera of ``frame``."""
-    return gtsam.symbol(POSE_SYMBOL, _index(frame, "frame"))
+    """Key of the ``gtsam.Pose3`` T_world_camera of ``frame`` (``gtsam.symbol('x', frame)``)."""
+    return _POSE_BASE | _index(frame, "frame")
 
 
 def line_u_key(line_id: int) -> int:
-    """Key of the ``gtsam.Rot3`` U of line ``line_id``."""
-    return gtsam.symbol(LINE_U_SYMBOL, _index(line_id, "line id"))
+    """Key of the ``gtsam.Rot3`` U of line ``line_id`` (``gtsam.symbol('u', line_id)``)."""
+    return _LINE_U_BASE | _index(line_id, "line id")
 
 
 def line_w_key(line_id: int) -> int:
-    """Key of the ``gtsam.Rot2`` W of line ``line_id``."""
-    return gtsam.symbol(LINE_W_SYMBOL, _index(line_id, "line id"))
+    """Key of the ``gtsam.Rot2`` W of line ``line_id`` (``gtsam.symbol('w', line_id)``)."""
+    return _LINE_W_BASE | _index(line_id, "line id")
 
 
 def copy_value(values: gtsam.Values, key: int, source: gtsam.Values) -> None:
@@ -47,7 +58,7 @@ def copy_value(values: gtsam.Values, key: int, source: gtsam.Values) -> None:
 
     ``x``: ``gtsam.Pose3`` (T_world_camera), ``u``: ``gtsam.Rot3``, ``w``: ``gtsam.Rot2``.
     """
-    symbol = chr(gtsam.Symbol(key).chr())
+    symbol = chr((int(key) >> _INDEX_BITS) & 0xFF)
     if symbol == POSE_SYMBOL:
         values.insert(key, source.atPose3(key))
     elif symbol == LINE_U_SYMBOL:

@@ -136,24 +136,33 @@ def refine_lines_at_fixed_cameras(
     if n and (index.min() < 0 or index.max() >= lines):
         raise ValueError(f"line_index must lie in [0, {lines}), got {index.min()}..{index.max()}")
 
-    def evaluate(u_rows, w_rows, jacobians):
+    def evaluate(U_lines, w_lines, rows, jacobians):  # noqa: N803
+        """Cost per line (and H, g) from ``rows`` (indices, increasing) at the lines' values.
+
+        Lines without rows among ``rows`` get 0 (and zero H, g): the caller keeps theirs. A
+        line's sums are over its rows in the same order whichever other rows are included,
+        so evaluating the rows of the lines still iterating gives those lines the same bits.
+        """
+        idx = index[rows]
+        m = len(idx)
         e, _, e_D_U, e_D_W, _ = line_reprojection_errors(  # noqa: N806
-            rotations, centres, u_rows, w_rows, intrinsics, segments,
-            with_jacobians=jacobians)
-        e = np.asarray(e).reshape(n, 2)
+            rotations[rows], centres[rows], U_lines[idx], w_lines[idx], intrinsics[rows],
+            segments[rows], with_jacobians=jacobians)
+        e = np.asarray(e).reshape(m, 2)
         r = np.sqrt(np.einsum("ni,ni->n", e, e)) / sigma_px
         row_loss, weights = row_losses(r, loss, k)
-        cost = np.bincount(index, weights=row_loss, minlength=lines)
+        cost = np.bincount(idx, weights=row_loss, minlength=lines)
         if not jacobians:
             return cost, None, None
-        jac = np.concatenate([np.asarray(e_D_U).reshape(n, 2, 3),
-                              np.asarray(e_D_W).reshape(n, 2, 1)], axis=2)
+        jac = np.concatenate([np.asarray(e_D_U).reshape(m, 2, 3),
+                              np.asarray(e_D_W).reshape(m, 2, 1)], axis=2)
         scale = weights / sigma_px**2
-        H = _per_line(scale[:, None, None] * np.einsum("nki,nkj->nij", jac, jac), index, lines)  # noqa: N806
-        g = _per_line(scale[:, None] * np.einsum("nki,nk->ni", jac, e), index, lines)
+        H = _per_line(scale[:, None, None] * np.einsum("nki,nkj->nij", jac, jac), idx, lines)  # noqa: N806
+        g = _per_line(scale[:, None] * np.einsum("nki,nk->ni", jac, e), idx, lines)
         return cost, H, g
 
-    cost, H, g = evaluate(U[index], w[index], True)  # noqa: N806
+    every_row = np.arange(n)
+    cost, H, g = evaluate(U, w, every_row, True)  # noqa: N806
     cost_before = cost.copy()
     steps = np.zeros(lines, dtype=np.int64)
     mu = np.full(lines, 1e-4)
@@ -161,6 +170,8 @@ def refine_lines_at_fixed_cameras(
     for _ in range(iterations):
         if not active.any():
             break
+        # only the rows of the lines still iterating (the others' results are final)
+        rows = every_row if active.all() else np.flatnonzero(active[index])
         diagonal = np.einsum("lii->li", H)
         damped = H + (mu[:, None] * diagonal + 1e-12 * (1.0 + diagonal))[:, :, None] * np.eye(4)
         try:
@@ -171,7 +182,7 @@ def refine_lines_at_fixed_cameras(
         new_u = U @ exp_so3(delta[:, :3])
         c, s = np.cos(delta[:, 3]), np.sin(delta[:, 3])
         new_w = np.stack([w[:, 0] * c - w[:, 1] * s, w[:, 1] * c + w[:, 0] * s], axis=1)
-        new_cost, _, _ = evaluate(new_u[index], new_w[index], False)
+        new_cost, _, _ = evaluate(new_u, new_w, rows, False)
         better = active & np.isfinite(new_cost) & (new_cost < cost)
         U[better], w[better] = new_u[better], new_w[better]  # noqa: N806
         steps += better
@@ -179,5 +190,8 @@ def refine_lines_at_fixed_cameras(
         small = np.sqrt(np.einsum("li,li->l", delta, delta)) < step_tol
         active &= ~small & (mu < 1e8)
         if better.any():
-            cost, H, g = evaluate(U[index], w[index], True)  # noqa: N806
+            # the lines that stepped: their cost, H and g at the new values (rows of theirs)
+            moved = np.flatnonzero(better[index])
+            new_cost, new_H, new_g = evaluate(U, w, moved, True)  # noqa: N806
+            cost[better], H[better], g[better] = new_cost[better], new_H[better], new_g[better]
     return LineRefinement(U=U, w=w, cost_before=cost_before, cost_after=cost, steps=steps)

@@ -257,3 +257,42 @@ def test_a_line_only_estimate_that_leaves_views_out_moves_to_a_line_that_explain
     fits = np.abs(reprojection_errors_px(builder.K, R, t, segments, d, m)).max(axis=1)
     assert sorted(inliers) == [int(k) for k in np.flatnonzero(fits <= gate)]
     assert len(inliers) == len(track)
+
+
+def test_lines_refined_together_are_each_line_refined_alone_bit_for_bit(room):
+    """The lines are independent problems: refined together (the rows of the lines still
+    iterating evaluated, the others' results final), each gives the bits it gives alone."""
+    from linebackend.line_refinement import refine_lines_at_fixed_cameras
+
+    _, builder, values = room
+    turned = values
+    chosen = [j for j in builder.landmarks()
+              if len(builder.active_line_observations(lines=[j])) >= 8][:8]
+    for degrees, line_id in zip((3.0, -5.0, 8.0, 2.0, -10.0, 4.0, 0.5, 12.0), chosen,
+                                strict=True):
+        turned = _turned(builder, turned, line_id, degrees)
+    rows = [(j, record) for j in chosen for _, _, record in
+            builder.active_line_observations(lines=[j])]
+    frames = np.array([builder.records[r].frame for _, r in rows])
+    poses = np.array([turned.atPose3(pose_key(int(f))).matrix() for f in frames])
+    line_index = np.array([chosen.index(j) for j, _ in rows])
+    anchors = np.array([builder.anchor_of(j) for j in chosen]).reshape(-1, 3)
+    U0 = np.array([turned.atRot3(line_u_key(j)).matrix() for j in chosen])  # noqa: N806
+    w0 = np.array([(turned.atRot2(line_w_key(j)).c(), turned.atRot2(line_w_key(j)).s())
+                   for j in chosen])
+    segments = builder._rec_segment.view[np.array([r for _, r in rows])]
+    R, t = poses[:, :3, :3], poses[:, :3, 3] - anchors[line_index]  # noqa: N806
+    together = refine_lines_at_fixed_cameras(R, t, U0, w0, builder._intrinsics, segments,
+                                             line_index, builder.pixel_sigma)
+    assert len(set(together.steps.tolist())) > 1  # the lines stop after different steps
+    for i in range(len(chosen)):
+        mine = line_index == i
+        alone = refine_lines_at_fixed_cameras(R[mine], t[mine], U0[i:i + 1], w0[i:i + 1],
+                                              builder._intrinsics, segments[mine],
+                                              np.zeros(int(mine.sum()), np.int64),
+                                              builder.pixel_sigma)
+        assert np.array_equal(alone.U[0], together.U[i])
+        assert np.array_equal(alone.w[0], together.w[i])
+        assert alone.cost_after[0] == together.cost_after[i]
+        assert alone.steps[0] == together.steps[i]
+        assert together.cost_after[i] <= together.cost_before[i]

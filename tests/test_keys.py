@@ -1,0 +1,40 @@
+"""The key scheme (factors/keys.py) against GTSAM's own symbols, bit for bit."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from linebackend.factors.keys import copy_value, line_u_key, line_w_key, pose_key, values_subset
+
+
+@pytest.mark.parametrize("index", [0, 1, 7, 12345, 2**31, 2**40 + 3, 2**56 - 1])
+def test_keys_are_gtsams_symbols(index):
+    assert pose_key(index) == gtsam.symbol("x", index)
+    assert line_u_key(index) == gtsam.symbol("u", index)
+    assert line_w_key(index) == gtsam.symbol("w", index)
+    # numpy integers and integral floats give the same key
+    assert pose_key(np.int64(index)) == gtsam.symbol("x", index)
+    symbol = gtsam.Symbol(line_w_key(index))
+    assert chr(symbol.chr()) == "w" and symbol.index() == index
+
+
+@pytest.mark.parametrize("bad", [-1, 2**56, 1.5, float("nan")])
+def test_keys_out_of_the_index_range_are_a_clear_error(bad):
+    for make in (pose_key, line_u_key, line_w_key):
+        with pytest.raises(ValueError, match=r"must be an integer in \[0, 2\*\*56\)"):
+            make(bad)
+
+
+def test_values_subset_types_by_the_symbol_and_rejects_foreign_keys():
+    source = gtsam.Values()
+    source.insert(pose_key(3), gtsam.Pose3(gtsam.Rot3.Yaw(0.2), np.array([1.0, 2.0, 3.0])))
+    source.insert(line_u_key(5), gtsam.Rot3.Roll(0.3))
+    source.insert(line_w_key(5), gtsam.Rot2(0.4))
+    subset = values_subset(source, [line_w_key(5), pose_key(3)])
+    assert subset.size() == 2
+    assert subset.atRot2(line_w_key(5)).theta() == pytest.approx(0.4)
+    assert subset.atPose3(pose_key(3)).equals(source.atPose3(pose_key(3)), 0.0)
+    with pytest.raises(ValueError, match="not of the key scheme"):
+        copy_value(gtsam.Values(), gtsam.symbol("l", 5), source)
