@@ -173,8 +173,10 @@ def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, fra
 
 def _pose_priors(builder: GraphBuilder, initial: gtsam.Values, values: gtsam.Values,
                  config: BatchConfig) -> gtsam.NonlinearFactorGraph:
-    """With ``fix_poses``: a prior (σ = ``fixed_pose_sigma``) at ``initial`` on every pose of
-    ``values``; else an empty graph."""
+    """Return the priors of ``fix_poses`` on the poses of ``values``.
+
+    σ = ``fixed_pose_sigma`` at ``initial``'s poses; an empty graph without ``fix_poses``.
+    """
     priors = gtsam.NonlinearFactorGraph()
     if config.fix_poses:
         noise = gtsam.noiseModel.Isotropic.Sigma(POSE_DOF, config.fixed_pose_sigma)
@@ -187,10 +189,10 @@ def _pose_priors(builder: GraphBuilder, initial: gtsam.Values, values: gtsam.Val
 
 def _local_round_lines(builder: GraphBuilder, before: np.ndarray,
                        fraction: float | None) -> list[int] | None:
-    """The landmarks of a local round after a gate, or ``None`` (a whole-graph round).
+    """Return the landmarks of a local round after a gate, or ``None`` (a whole-graph round).
 
     ``before``: the active line records before the gate. ``None`` when the gate changed more
-    than ``fraction`` of them or ``fraction`` is ``None`` (see ``BatchConfig.local_round_fraction``).
+    than ``fraction`` of them or ``fraction`` is ``None`` (``BatchConfig.local_round_fraction``).
     """
     if fraction is None:
         return None
