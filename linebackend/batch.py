@@ -207,14 +207,8 @@ def _local_round_lines(builder: GraphBuilder, before: np.ndarray,
 def _refine_locally(builder: GraphBuilder, values: gtsam.Values,
                     line_ids: list[int]) -> gtsam.Values:
     """``values`` with ``line_ids`` refined alone at its poses (a local round)."""
-    refined = builder.refine_landmarks_at_poses(values, line_ids)
-    if not refined:
-        return values
-    estimate = gtsam.Values(values)
-    for line_id, (U, W) in refined.items():  # noqa: N806
-        estimate.update(line_u_key(line_id), U)
-        estimate.update(line_w_key(line_id), W)
-    return estimate
+    refined = builder.landmarks_refined_at_poses(values, line_ids)
+    return values if refined is None else refined
 
 
 def _gate(

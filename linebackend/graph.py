@@ -1315,6 +1315,22 @@ class GraphBuilder:
         """Return the robust threshold on a line factor's whitened norm (|e| / pixel σ)."""
         return self.config.robust_threshold * self.gate_sigma / self.pixel_sigma
 
+    def landmarks_refined_at_poses(self, values: gtsam.Values,
+                                   line_ids: Iterable[int]) -> gtsam.Values | None:
+        """Return a copy of ``values`` with ``line_ids`` refined alone at its poses, or ``None``.
+
+        :meth:`refine_landmarks_at_poses` written into a copy (every other value bit for bit);
+        ``None`` when no landmark's cost went down.
+        """
+        refined = self.refine_landmarks_at_poses(values, line_ids)
+        if not refined:
+            return None
+        out = gtsam.Values(values)
+        for line_id, (U, W) in refined.items():  # noqa: N806
+            out.update(line_u_key(line_id), U)
+            out.update(line_w_key(line_id), W)
+        return out
+
     def refine_landmarks_at_poses(self, values: gtsam.Values, line_ids: Iterable[int],
                                   iterations: int = 20) -> dict[int, tuple[gtsam.Rot3, gtsam.Rot2]]:
         """Refine landmarks on their active observations with the poses of ``values`` held.
@@ -1794,14 +1810,7 @@ def refine_moving_landmarks(builder: GraphBuilder, values: gtsam.Values,
             theta, phi = delta.at(u_key), delta.at(w_key)
             if float(theta.dot(theta) + phi.dot(phi)) > threshold * threshold:
                 moving.append(line_id)
-    refined = builder.refine_landmarks_at_poses(values, moving) if moving else {}
-    if not refined:
-        return None
-    out = gtsam.Values(values)
-    for line_id, (U, W) in refined.items():  # noqa: N806
-        out.update(line_u_key(line_id), U)
-        out.update(line_w_key(line_id), W)
-    return out
+    return builder.landmarks_refined_at_poses(values, moving) if moving else None
 
 
 def gauss_newton_pose_steps(

@@ -667,14 +667,10 @@ class IsamRunner:
     def _converge_locally(self, line_ids: list[int]) -> None:
         """Refine ``line_ids`` alone at the estimate's poses (a local round of :meth:`finish`)."""
         self.local_rounds += 1
-        refined = self.builder.refine_landmarks_at_poses(self.estimate, line_ids)
-        if not refined:
+        refined = self.builder.landmarks_refined_at_poses(self.estimate, line_ids)
+        if refined is None:
             return
-        estimate = gtsam.Values(self.estimate)
-        for line_id, (U, W) in refined.items():  # noqa: N806
-            estimate.update(line_u_key(line_id), U)
-            estimate.update(line_w_key(line_id), W)
-        self.estimate = estimate
+        self.estimate = refined
         self._isam_at_estimate = False
 
     def _absolute_tol(self) -> float:
