@@ -19,8 +19,9 @@ LINE_W_SYMBOL = "w"
 
 _INDEX_BITS = 56
 _MAX_INDEX = 2**_INDEX_BITS
-# gtsam.symbol(c, j) is (ord(c) << 56) | j: the keys are made in Python (a pybind11 call per key
-# was ~1 µs, a million of them in a 2000-frame refine; tests/test_packaging.py checks the bits)
+# gtsam.symbol(c, j) is (ord(c) << 56) | j: the keys are made in Python (0.15 µs per key instead
+# of 0.35 with gtsam.symbol and the old range check; about a million keys in a 2000-frame
+# refine); tests/test_keys.py checks the bits
 _POSE_BASE = ord(POSE_SYMBOL) << _INDEX_BITS
 _LINE_U_BASE = ord(LINE_U_SYMBOL) << _INDEX_BITS
 _LINE_W_BASE = ord(LINE_W_SYMBOL) << _INDEX_BITS
