@@ -1162,23 +1162,49 @@ def consensus_inliers(
     scale = max(float(np.max(np.linalg.norm(centres - centre, axis=1))), 1e-3)
     picks = np.unique(np.linspace(0, n - 1, min(n, 12)).round().astype(int))
     min_cos = math.cos(math.radians(max(config.min_plane_angle_deg, 0.1)))
-    best, best_support = None, 0
-    tried = 0
-    reprojection = _ReprojectionViews(K, rotations, centres, segments)
-    for a_index, i in enumerate(picks):
-        for j in picks[a_index + 1:]:
-            if tried >= max_hypotheses:
-                break
-            if frames[i] == frames[j] or abs(float(planes[i, :3] @ planes[j, :3])) > min_cos:
-                continue
-            tried += 1
-            d, m = _conditioned_line(planes[[i, j]], centre, scale)
-            if not np.all(np.isfinite(d)):
-                continue
-            inliers = reprojection.worst(d, m) <= config.max_reprojection_px
-            support = len(set(frames[inliers].tolist()))
-            if support > best_support:
-                best, best_support = inliers, support
-    if best is None or best_support < config.min_views:
+    # The hypotheses: pairs (i < j) of picks in row-major order, of different frames and planes
+    # apart, the first max_hypotheses of them, all evaluated at once (the loop over them gave
+    # the same inlier masks on every call of the 500-, 1000- and 2000-frame warehouse logs'
+    # refines, 608 calls, at 3-4x the time; tests/test_triangulation_fast.py compares with the
+    # verbatim reference).
+    first, second = np.triu_indices(len(picks), 1)
+    cosines = np.abs(np.einsum("hi,hi->h", planes[picks[first], :3], planes[picks[second], :3]))
+    usable = (frames[picks[first]] != frames[picks[second]]) & ~(cosines > min_cos)
+    first, second = picks[first[usable]][:max_hypotheses], picks[second[usable]][:max_hypotheses]
+    if not len(first):
         return None
-    return best
+    # each pair's line as _conditioned_line makes it (X' = (X − centre)/scale, the normal matrix)
+    conditioned = planes.copy()
+    conditioned[:, 3] = (planes[:, 3] + planes[:, :3] @ centre) / scale
+    pair = np.stack([conditioned[first], conditioned[second]], axis=1)  # (H, 2, 4)
+    _, vectors = np.linalg.eigh(np.transpose(pair, (0, 2, 1)) @ pair)
+    b, a = vectors[:, :, 0], vectors[:, :, 1]  # of the two smallest eigenvalues
+    d = a[:, 3:4] * b[:, :3] - b[:, 3:4] * a[:, :3]
+    norm = np.sqrt(np.einsum("hi,hi->h", d, d))
+    finite = norm >= 1e-12  # else a line at infinity: no hypothesis
+    if not finite.any():
+        return None
+    d = d[finite] / norm[finite, None]
+    m = scale * (np.cross(a[finite, :3], b[finite, :3]) / norm[finite, None]) + np.cross(centre, d)
+    # every hypothesis against every view: worst endpoint distance (px), (H, n)
+    views = _ReprojectionViews(K, rotations, centres, segments)
+    dd = d[:, None, :]
+    v = m[:, None, :] - (views.t_a[None] * dd[..., _PERM_B]
+                                     - views.t_b[None] * dd[..., _PERM_A])
+    m_camera = np.einsum("nji,hnj->hni", rotations, v)
+    image_lines = np.linalg.solve(K.T, m_camera.reshape(-1, 3).T).T.reshape(m_camera.shape)
+    norms = np.maximum(np.linalg.norm(image_lines[..., :2], axis=2), 1e-300)
+    l0, l1, l2 = image_lines[..., 0], image_lines[..., 1], image_lines[..., 2]
+    start_px = l0 * segments[:, 0] + l1 * segments[:, 1] + l2
+    end_px = l0 * segments[:, 2] + l1 * segments[:, 3] + l2
+    inliers = np.maximum(np.abs(start_px), np.abs(end_px)) / norms <= config.max_reprojection_px
+    # support: the distinct frames among a hypothesis's inliers; the first best wins
+    _, frame_index = np.unique(frames, return_inverse=True)
+    hit = np.zeros((len(d), int(frame_index.max()) + 1), dtype=bool)
+    rows, columns = np.nonzero(inliers)
+    hit[rows, frame_index.reshape(-1)[columns]] = True
+    support = hit.sum(axis=1)
+    best = int(np.argmax(support))
+    if support[best] == 0 or support[best] < config.min_views:
+        return None
+    return inliers[best]
