@@ -54,12 +54,17 @@ def line_w_key(line_id: int) -> int:
     return _LINE_W_BASE | _index(line_id, "line id")
 
 
+def key_symbol(key: int) -> str:
+    """Return the symbol character of a key (``'x'``, ``'u'``, ``'w'`` in the key scheme)."""
+    return chr((int(key) >> _INDEX_BITS) & 0xFF)
+
+
 def copy_value(values: gtsam.Values, key: int, source: gtsam.Values) -> None:
     """Insert into ``values`` the value of ``key`` in ``source``, typed by the key's symbol.
 
     ``x``: ``gtsam.Pose3`` (T_world_camera), ``u``: ``gtsam.Rot3``, ``w``: ``gtsam.Rot2``.
     """
-    symbol = chr((int(key) >> _INDEX_BITS) & 0xFF)
+    symbol = key_symbol(key)
     if symbol == POSE_SYMBOL:
         values.insert(key, source.atPose3(key))
     elif symbol == LINE_U_SYMBOL:

@@ -187,23 +187,6 @@ def _pose_priors(builder: GraphBuilder, initial: gtsam.Values, values: gtsam.Val
     return priors
 
 
-def _local_round_lines(builder: GraphBuilder, before: np.ndarray,
-                       fraction: float | None) -> list[int] | None:
-    """Return the landmarks of a local round after a gate, or ``None`` (a whole-graph round).
-
-    ``before``: the active line records before the gate. ``None`` when the gate changed more
-    than ``fraction`` of them or ``fraction`` is ``None`` (``BatchConfig.local_round_fraction``).
-    """
-    if fraction is None:
-        return None
-    after = builder.active_line_records()
-    changed = np.setxor1d(before, after, assume_unique=True)
-    if len(changed) > fraction * max(len(before), 1):
-        return None
-    lines = set(builder.landmarks())
-    return sorted(j for j in set(builder.record_line_ids(changed).tolist()) if j in lines)
-
-
 def _refine_locally(builder: GraphBuilder, values: gtsam.Values,
                     line_ids: list[int]) -> gtsam.Values:
     """``values`` with ``line_ids`` refined alone at its poses (a local round)."""
@@ -305,7 +288,8 @@ def run_batch(
         if r == 0 and a == 0 and added == 0:
             break
         local = (None if added or round_index == 0 or stiff
-                 else _local_round_lines(builder, before, config.local_round_fraction))
+                 or config.local_round_fraction is None
+                 else builder.landmarks_changed_since(before, config.local_round_fraction))
     if config.pose_steps > 0 and not config.fix_poses and not stiff:
         graph = active_graph(builder)
         error_of = builder.graph_error_function()

@@ -1315,6 +1315,20 @@ class GraphBuilder:
         """Return the robust threshold on a line factor's whitened norm (|e| / pixel σ)."""
         return self.config.robust_threshold * self.gate_sigma / self.pixel_sigma
 
+    def landmarks_changed_since(self, before: np.ndarray, fraction: float) -> list[int] | None:
+        """Return the landmarks whose active line records changed since ``before``, or ``None``.
+
+        ``before``: :meth:`active_line_records` at some earlier moment (e.g. before a gate).
+        ``None`` when more than ``fraction`` of those records changed (removed or added): the
+        test of a local round (``IsamConfig.final_local_round_fraction``,
+        ``BatchConfig.local_round_fraction``).
+        """
+        changed = np.setxor1d(before, self.active_line_records(), assume_unique=True)
+        if len(changed) > fraction * max(len(before), 1):
+            return None
+        lines = set(self.landmarks())
+        return sorted(j for j in set(self.record_line_ids(changed).tolist()) if j in lines)
+
     def landmarks_refined_at_poses(self, values: gtsam.Values,
                                    line_ids: Iterable[int]) -> gtsam.Values | None:
         """Return a copy of ``values`` with ``line_ids`` refined alone at its poses, or ``None``.

@@ -340,7 +340,7 @@ def frame_update_params(graph: gtsam.NonlinearFactorGraph, removals: list[int],
     constrained = []
     old = False
     for key in graph.keyVector():
-        if chr(gtsam.Symbol(key).chr()) == key_scheme.POSE_SYMBOL and key not in recent_poses:
+        if key_scheme.key_symbol(key) == key_scheme.POSE_SYMBOL and key not in recent_poses:
             old = True
         else:
             constrained.append(key)
@@ -657,12 +657,7 @@ class IsamRunner:
         fraction = self.config.final_local_round_fraction
         if fraction is None or self._stiff:
             return None
-        after = self.builder.active_line_records()
-        changed = np.setxor1d(before, after, assume_unique=True)
-        if len(changed) > fraction * max(len(before), 1):
-            return None
-        lines = set(self.builder.landmarks())
-        return sorted(j for j in set(self.builder.record_line_ids(changed).tolist()) if j in lines)
+        return self.builder.landmarks_changed_since(before, fraction)
 
     def _converge_locally(self, line_ids: list[int]) -> None:
         """Refine ``line_ids`` alone at the estimate's poses (a local round of :meth:`finish`)."""

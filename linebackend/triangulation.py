@@ -1165,7 +1165,7 @@ def consensus_inliers(
     # The hypotheses: pairs (i < j) of picks in row-major order, of different frames and planes
     # apart, the first max_hypotheses of them, all evaluated at once (the loop over them gave
     # the same inlier masks on every call of the 500-, 1000- and 2000-frame warehouse logs'
-    # refines, 608 calls, at 3-4x the time; tests/test_triangulation_fast.py compares with the
+    # refines, 544 calls, at 3-4x the time; tests/test_triangulation_fast.py compares with the
     # verbatim reference).
     first, second = np.triu_indices(len(picks), 1)
     cosines = np.abs(np.einsum("hi,hi->h", planes[picks[first], :3], planes[picks[second], :3]))
@@ -1173,31 +1173,21 @@ def consensus_inliers(
     first, second = picks[first[usable]][:max_hypotheses], picks[second[usable]][:max_hypotheses]
     if not len(first):
         return None
-    # each pair's line as _conditioned_line makes it (X' = (X − centre)/scale, the normal matrix)
-    conditioned = planes.copy()
-    conditioned[:, 3] = (planes[:, 3] + planes[:, :3] @ centre) / scale
-    pair = np.stack([conditioned[first], conditioned[second]], axis=1)  # (H, 2, 4)
-    _, vectors = np.linalg.eigh(np.transpose(pair, (0, 2, 1)) @ pair)
-    b, a = vectors[:, :, 0], vectors[:, :, 1]  # of the two smallest eigenvalues
-    d = a[:, 3:4] * b[:, :3] - b[:, 3:4] * a[:, :3]
-    norm = np.sqrt(np.einsum("hi,hi->h", d, d))
-    finite = norm >= 1e-12  # else a line at infinity: no hypothesis
+    # each pair's line (_conditioned_lines, NaN at infinity: no hypothesis), then every
+    # hypothesis against every view (worst_endpoint_distances over the (H, n) pairs)
+    lines = _conditioned_lines([(k, planes[[i, j]], centre, scale)
+                                for k, (i, j) in enumerate(zip(first, second, strict=True))])
+    d = np.array([line[0] for line in lines])
+    m = np.array([line[1] for line in lines])
+    finite = np.all(np.isfinite(d), axis=1)
     if not finite.any():
         return None
-    d = d[finite] / norm[finite, None]
-    m = scale * (np.cross(a[finite, :3], b[finite, :3]) / norm[finite, None]) + np.cross(centre, d)
-    # every hypothesis against every view: worst endpoint distance (px), (H, n)
-    views = _ReprojectionViews(K, rotations, centres, segments)
-    dd = d[:, None, :]
-    v = m[:, None, :] - (views.t_a[None] * dd[..., _PERM_B]
-                                     - views.t_b[None] * dd[..., _PERM_A])
-    m_camera = np.einsum("nji,hnj->hni", rotations, v)
-    image_lines = np.linalg.solve(K.T, m_camera.reshape(-1, 3).T).T.reshape(m_camera.shape)
-    norms = np.maximum(np.linalg.norm(image_lines[..., :2], axis=2), 1e-300)
-    l0, l1, l2 = image_lines[..., 0], image_lines[..., 1], image_lines[..., 2]
-    start_px = l0 * segments[:, 0] + l1 * segments[:, 1] + l2
-    end_px = l0 * segments[:, 2] + l1 * segments[:, 3] + l2
-    inliers = np.maximum(np.abs(start_px), np.abs(end_px)) / norms <= config.max_reprojection_px
+    d, m = d[finite], m[finite]
+    hypothesis = np.repeat(np.arange(len(d)), n)
+    view = np.tile(np.arange(n), len(d))
+    worst = worst_endpoint_distances(K, rotations[view], centres[view], segments[view],
+                                     d[hypothesis], m[hypothesis]).reshape(len(d), n)
+    inliers = worst <= config.max_reprojection_px
     # support: the distinct frames among a hypothesis's inliers; the first best wins
     _, frame_index = np.unique(frames, return_inverse=True)
     hit = np.zeros((len(d), int(frame_index.max()) + 1), dtype=bool)

@@ -6,7 +6,14 @@ import gtsam
 import numpy as np
 import pytest
 
-from linebackend.factors.keys import copy_value, line_u_key, line_w_key, pose_key, values_subset
+from linebackend.factors.keys import (
+    copy_value,
+    key_symbol,
+    line_u_key,
+    line_w_key,
+    pose_key,
+    values_subset,
+)
 
 
 @pytest.mark.parametrize("index", [0, 1, 7, 12345, 2**31, 2**40 + 3, 2**56 - 1])
@@ -18,6 +25,8 @@ def test_keys_are_gtsams_symbols(index):
     assert pose_key(np.int64(index)) == gtsam.symbol("x", index)
     symbol = gtsam.Symbol(line_w_key(index))
     assert chr(symbol.chr()) == "w" and symbol.index() == index
+    assert [key_symbol(k(index)) for k in (pose_key, line_u_key, line_w_key)] == ["x", "u", "w"]
+    assert key_symbol(gtsam.symbol("l", index)) == "l"
 
 
 @pytest.mark.parametrize("bad", [-1, 2**56, 1.5, float("nan")])
