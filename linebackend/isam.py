@@ -11,7 +11,9 @@ Then the **online gate** removes only *gross* errors, ``|e|²/σ² > online_outl
 threshold there), on the frame's new observations and, every :attr:`IsamConfig.full_gate_every`
 frames, on every observation whose variables moved since the last such gate (iSAM2 leaves the
 others exactly as they were, so their χ² are unchanged), where excluded observations (removed,
-rejected, duplicates) whose χ² is below ``readmit_chi2`` (9.21) come back. The **strict
+rejected, duplicates) whose χ² is below ``readmit_chi2`` (9.21) come back — online only if they
+also pass the online gate at iSAM2's linearisation point, where the factor is linearised, and
+were not removed again after an earlier online readmission (:meth:`IsamRunner._readmit_fitting`). The **strict
 gate** (``outlier_chi2`` = 13.82, the 99.9 % quantile with 2 degrees of freedom) runs in
 :meth:`IsamRunner.finish` on the converged estimate. A landmark left with fewer than
 ``min_views`` active observations goes **back to pending** (its factors leave iSAM2 at once,
@@ -372,6 +374,14 @@ class IsamRunner:
         self.updates: list[UpdateStats] = []
         self.outliers_removed = 0
         self.readmitted = 0
+        #: online readmissions refused (:meth:`_readmit_fitting`): the observation is gross at
+        #: iSAM2's linearisation point, or the online gate removed it again after an online
+        #: readmission
+        self.readmissions_deferred = 0
+        #: (line, obs) readmitted online, and those the online gate removed again after that
+        #: (they stay out until :meth:`finish`)
+        self._readmitted_online: set[tuple[int, int]] = set()
+        self._no_online_readmission: set[tuple[int, int]] = set()
         #: landmarks seated on another line at the converged poses (GraphBuilder.reseat_landmarks)
         self.reseated = 0
         #: landmarks sent back to pending (lost support, indeterminant systems)
@@ -545,7 +555,11 @@ class IsamRunner:
         self._pending_removals = []
         self.estimate = self.isam.calculateEstimate()
         if self.config.outlier_gate and self.online_outlier_chi2 > self.config.outlier_chi2:
-            self._readmit_fitting(self.online_outlier_chi2)
+            self._finishing = True  # readmitted for the batch, outside iSAM2: at the estimate
+            try:
+                self._readmit_fitting(self.online_outlier_chi2)
+            finally:
+                self._finishing = False
             self._readmit_queued()
         return self.estimate
 
@@ -898,6 +912,10 @@ class IsamRunner:
             for index in candidates[chi2 > threshold]:
                 index = int(index)
                 line_id = builder.records[index].line_id
+                if not self._finishing and not self._stiff:
+                    pair = (line_id, builder.records[index].observation)
+                    if pair in self._readmitted_online:
+                        self._no_online_readmission.add(pair)
                 builder.remove_observation(index)
                 slot = builder.records[index].graph_index
                 if slot >= 0:
@@ -922,6 +940,23 @@ class IsamRunner:
         """Queue the excluded observations of landmarks whose χ² is below ``threshold``.
 
         Default ``readmit_chi2``; with ``near`` (lines, frames) only the observations there.
+
+        Online (the frame steps; not for a log weighted with the tiny σ floor, whose online gate
+        is the strict one) two more rules, because a readmitted factor enters iSAM2 linearised at
+        iSAM2's linearisation point θ, not at the estimate. Where θ is stale (a variable's
+        update just under ``relinearize_threshold``) an observation that fits the estimate can
+        be gross at θ, and the update with it linearised there can throw the line off
+        (measured, growing warehouse 4000 frames: a line with 102 observations, 18 of them
+        readmitted at χ² 1–8 — χ² 283 at θ — went 1.5 rad off in that update, the next frame's
+        gate removed them, the update after brought the line back; so at every full gate for
+        300 frames, each time two updates that re-eliminate the path from those old poses to
+        the root). (1) An observation must also pass the online gate at θ
+        (``online_outlier_chi2``); (2) one that the online gate removed again after an online
+        readmission is not readmitted online again (the cycles that remain with (1): readmitted
+        at χ² 114 at θ, removed at the next full gate at 264, back at the one after). Both wait
+        (:attr:`readmissions_deferred`) for :meth:`finish`, which readmits at the converged
+        estimate, outside iSAM2. Measured on that log: online removals 30.9 k → 13.4 k,
+        readmissions 26.7 k → 8.7 k, the whole ``refine`` 442 → 331 s (docs/backend.md).
         """
         threshold = self.config.readmit_chi2 if threshold is None else threshold
         builder = self.builder
@@ -933,10 +968,21 @@ class IsamRunner:
         if not pairs:
             return
         chi2 = builder.whitened_chi2(pairs, estimate)
-        for (line_id, obs), value in zip(pairs, chi2, strict=True):
-            if value < threshold:
-                builder.queue_readmission(line_id, obs)
-                self.readmitted += 1
+        fitting = [pair for pair, value in zip(pairs, chi2, strict=True) if value < threshold]
+        if fitting and not self._finishing and not self._stiff:
+            again = [pair for pair in fitting if pair not in self._no_online_readmission]
+            if len(again) < len(fitting):
+                self.readmissions_deferred += len(fitting) - len(again)
+                fitting = again
+            if fitting:
+                at_theta = builder.whitened_chi2(fitting, self._linearization_point)
+                linearisable = at_theta <= self.online_outlier_chi2
+                self.readmissions_deferred += int(np.count_nonzero(~linearisable))
+                fitting = [pair for pair, ok in zip(fitting, linearisable, strict=True) if ok]
+            self._readmitted_online.update(fitting)
+        for line_id, obs in fitting:
+            builder.queue_readmission(line_id, obs)
+            self.readmitted += 1
 
     def _demote(self, line_id: int, reason: TrackReason) -> None:
         for index in self.builder.demote_landmark(line_id, self._current_frame(), reason):

@@ -94,6 +94,10 @@ class RefineStats:
     outliers_removed: int
     readmitted: int
     landmarks_demoted: int
+    #: online readmissions the iSAM2 mode refused and left to ``finish()`` (gross at iSAM2's
+    #: linearisation point, or removed again after an online readmission:
+    #: :meth:`linebackend.isam.IsamRunner._readmit_fitting`)
+    readmissions_deferred: int
     rejected_at_initialisation: int
     unassociated_segments: int
     tracks: int
@@ -442,7 +446,7 @@ def refine_frames(
     warnings_list: list[str] = []
     lm_iterations = 0
     iteration_maps: list[LineMap] = []
-    outliers = readmitted = dropped = reseated = 0
+    outliers = readmitted = dropped = reseated = deferred = 0
     pose_cov: dict[int, np.ndarray] = {}
     line_cov: dict[int, np.ndarray] = {}
 
@@ -466,6 +470,7 @@ def refine_frames(
             runner.landmarks_demoted,
         )
         reseated = runner.reseated
+        deferred = runner.readmissions_deferred
         warnings_list.extend(runner.warnings)
         stage["isam2_s"] = time.perf_counter() - t0
         stage.update({f"isam2_{k}": v for k, v in runner.stage_seconds().items()})
@@ -539,6 +544,7 @@ def refine_frames(
         inlier_observations=sum(t.active_count() for t in tracks),
         outliers_removed=outliers,
         readmitted=readmitted,
+        readmissions_deferred=deferred,
         landmarks_demoted=dropped,
         landmarks_reseated=reseated,
         rejected_at_initialisation=sum(

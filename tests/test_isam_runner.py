@@ -369,3 +369,97 @@ def test_frame_params_leave_old_poses_to_colamd_and_give_the_same_estimate():
                                        odometry))
     usual.add(gtsam.RangeFactor3D(gtsam.symbol("x", 300), point_key, 1.0, ranged))
     assert frame_update_params(usual, [1], recent) is None
+
+
+def test_online_readmission_needs_the_observation_to_fit_at_the_linearisation_point(
+        warehouse_log):
+    """A readmitted factor enters iSAM2 linearised at θ (iSAM2's linearisation point): online
+    an excluded observation comes back only if it fits the estimate (χ² below the threshold)
+    *and* passes the online gate at θ. Checked against the χ² computed separately at both,
+    once with the real θ and once with a θ in which one landmark is turned by 0.3 rad."""
+    builder = GraphBuilder(warehouse_log.header)
+    runner = IsamRunner(builder)
+    for frame in warehouse_log.frames[:70]:
+        runner.step(frame)
+    runner._readmit_queued()  # an empty queue: what follows is this test's readmissions
+    builder._readmit.clear()
+    estimate = runner.estimate
+    theta = runner._linearization_point
+    excluded = [(j, o) for j, o in builder.excluded_observations()
+                if estimate.exists(line_u_key(j))]
+    # a lenient readmission threshold (the online gate's): more candidates than the default
+    threshold = runner.online_outlier_chi2
+    fits = {p for p, c in zip(excluded, builder.whitened_chi2(excluded, estimate))
+            if c < threshold}
+    assert len(fits) >= 3, "the log should have excluded observations that fit the estimate"
+
+    def expected(at_theta: gtsam.Values) -> set[tuple[int, int]]:
+        pairs = sorted(fits)
+        chi2 = builder.whitened_chi2(pairs, at_theta)
+        return {p for p, c in zip(pairs, chi2) if c <= runner.online_outlier_chi2}
+
+    def queued(at_theta: gtsam.Values) -> tuple[set[tuple[int, int]], int]:
+        runner._linearization_point = at_theta
+        deferred = runner.readmissions_deferred
+        runner._readmit_fitting(threshold)
+        got = set(builder._readmit)
+        builder._readmit.clear()
+        return got, runner.readmissions_deferred - deferred
+
+    got, deferred = queued(theta)
+    assert got == expected(theta) and deferred == len(fits) - len(got)
+    # one landmark's θ turned far off: its fitting observations wait, the others come back
+    victim = max({j for j, _ in fits}, key=lambda j: sum(1 for p in fits if p[0] == j))
+    turned = gtsam.Values(theta)
+    key = line_u_key(victim)
+    turned.update(key, theta.atRot3(key).compose(gtsam.Rot3.Rx(0.3)))
+    got, deferred = queued(turned)
+    want = expected(turned)
+    assert got == want
+    assert not any(j == victim for j, _ in got)
+    assert deferred == len(fits) - len(want) > 0
+    # in finish() (outside iSAM2) only the estimate counts
+    runner._finishing = True
+    try:
+        got, deferred = queued(turned)
+    finally:
+        runner._finishing = False
+        runner._linearization_point = theta
+    assert got == fits and deferred == 0
+
+
+def test_an_observation_removed_again_after_an_online_readmission_waits_for_finish(
+        warehouse_log):
+    """Named case, the cycle measured on a 4000-frame log (an observation readmitted at every
+    full gate and removed by the next frame's gate, 150 times): once the online gate removes
+    an observation it had readmitted online, it is not readmitted online again; ``finish()``
+    (at the converged estimate) still readmits it."""
+    builder = GraphBuilder(warehouse_log.header)
+    runner = IsamRunner(builder)
+    for frame in warehouse_log.frames[:70]:
+        runner.step(frame)
+    runner._readmit_queued()
+    builder._readmit.clear()
+    threshold = 1e12  # every excluded observation fits: those that pass at θ come back
+    runner._readmit_fitting(threshold)
+    readmitted = list(builder._readmit)
+    assert readmitted, "precondition: an excluded observation that fits"
+    pair = readmitted[0]
+    runner._readmit_queued()
+    records = [i for i, r in enumerate(builder.records)
+               if r.active and (r.line_id, r.observation) == pair]
+    assert len(records) == 1
+    runner._gate(records, readmit=False, threshold=-1.0)  # the online gate removes it again
+    assert not builder.records[records[0]].active
+    deferred = runner.readmissions_deferred
+    runner._readmit_fitting(threshold)
+    assert pair not in builder._readmit
+    assert runner.readmissions_deferred > deferred
+    builder._readmit.clear()
+    runner._finishing = True
+    try:
+        runner._readmit_fitting(threshold)
+    finally:
+        runner._finishing = False
+    assert pair in builder._readmit
+    builder._readmit.clear()
