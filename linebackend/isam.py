@@ -13,9 +13,10 @@ frames, on every observation whose variables moved since the last such gate (iSA
 others exactly as they were, so their χ² are unchanged), where excluded observations (removed,
 rejected, duplicates) whose χ² is below ``readmit_chi2`` (9.21) come back — online only if they
 also pass the online gate at iSAM2's linearisation point, where the factor is linearised, and
-were not removed again after an earlier online readmission (:meth:`IsamRunner._readmit_fitting`). The **strict
-gate** (``outlier_chi2`` = 13.82, the 99.9 % quantile with 2 degrees of freedom) runs in
-:meth:`IsamRunner.finish` on the converged estimate. A landmark left with fewer than
+were not removed again after an earlier online readmission
+(:meth:`IsamRunner._readmit_fitting`). The **strict gate** (``outlier_chi2`` = 13.82, the
+99.9 % quantile with 2 degrees of freedom) runs in :meth:`IsamRunner.finish` on the converged
+estimate. A landmark left with fewer than
 ``min_views`` active observations goes **back to pending** (its factors leave iSAM2 at once,
 iSAM2 removes the unused variables) and is triangulated again when its track allows — never
 dropped for good.
