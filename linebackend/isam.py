@@ -375,9 +375,9 @@ class IsamRunner:
         self.updates: list[UpdateStats] = []
         self.outliers_removed = 0
         self.readmitted = 0
-        #: online readmissions refused (:meth:`_readmit_fitting`): the observation is gross at
-        #: iSAM2's linearisation point, or the online gate removed it again after an online
-        #: readmission
+        #: online readmissions refused (:meth:`_readmit_fitting`), counted per gate that
+        #: refused one: the observation is gross at iSAM2's linearisation point, or the online
+        #: gate removed it again after an online readmission
         self.readmissions_deferred = 0
         #: (line, obs) readmitted online, and those the online gate removed again after that
         #: (they stay out until :meth:`finish`)

@@ -94,9 +94,9 @@ class RefineStats:
     outliers_removed: int
     readmitted: int
     landmarks_demoted: int
-    #: online readmissions the iSAM2 mode refused and left to ``finish()`` (gross at iSAM2's
-    #: linearisation point, or removed again after an online readmission:
-    #: :meth:`linebackend.isam.IsamRunner._readmit_fitting`)
+    #: online readmissions the iSAM2 mode refused and left to ``finish()``, counted per
+    #: gate that refused one (gross at iSAM2's linearisation point, or removed again after an
+    #: online readmission: :meth:`linebackend.isam.IsamRunner._readmit_fitting`)
     readmissions_deferred: int
     rejected_at_initialisation: int
     unassociated_segments: int

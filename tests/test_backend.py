@@ -221,9 +221,11 @@ def test_outlier_gate_removes_wrong_associations_and_stats_count_them():
     assert result.stats.outliers_removed > 0
     s = result.line_map.stats
     for key in ("frames", "landmarks", "observations", "outliers_removed",
-                "tracks_never_initialised", "final_cost", "stage_seconds"):
+                "tracks_never_initialised", "final_cost", "stage_seconds",
+                "readmissions_deferred"):
         assert key in s
     assert s["frames"] == 40
+    assert isinstance(s["readmissions_deferred"], int) and s["readmissions_deferred"] >= 0
     assert rep.reprojection_rmse_px < 2.0
 
 
