@@ -34,7 +34,10 @@ dropped (wrong associations); the first-order uncertainty of the line (:func:`li
 times the line's distance to the cameras — the 1° plane-angle gate alone let through lines 25°
 off (median) on the room scene, because short segments at 1 px noise barely constrain the
 plane; with 2° / 0.1 the median initial error is about 1°, 90 % below 3.4°; last, the points
-of the line on the endpoint rays in front of every inlier camera by at least ``min_depth_m``.
+of the line on the endpoint rays in front of every inlier camera by at least ``min_depth_m`` —
+where an endpoint ray at least ``min_depth_ray_angle_deg`` off the line fails it, that view is
+dropped as a wrong association (within the same ``max_rejected_fraction``) and the line solved
+again; a failing endpoint nearer the line rejects the track.
 """
 
 from __future__ import annotations
@@ -322,6 +325,10 @@ class TriangulationConfig:
     min_plane_angle_deg: float = 1.0
     max_reprojection_px: float = 5.0
     min_depth_m: float = 0.05
+    #: A view whose endpoint ray at least this far off the line meets the line behind the
+    #: camera is a wrong association and is dropped (within ``max_rejected_fraction``); a
+    #: failing endpoint nearer the line (undetermined there) rejects the track as before.
+    min_depth_ray_angle_deg: float = 5.0
     max_rejected_fraction: float = 0.34
     refine_iterations: int = 3
     pixel_sigma: float = 1.0
@@ -597,6 +604,33 @@ def _refine_line(K, rotations, centres, segments, d, m, iterations):  # noqa: N8
     return d_out, m_local + np.array(_cross3(origin.tolist(), d_out.tolist()))
 
 
+def _views_behind(K, rotations, segments, d, depths, config) -> np.ndarray | None:  # noqa: N803
+    """Return the views (indices among those given) that see the line behind them, or None.
+
+    Behind: an endpoint whose ray is at least ``min_depth_ray_angle_deg`` off the line has its
+    point of the line at a depth below ``min_depth_m``. Raises :class:`_GrazingDepth` when an
+    endpoint nearer the line (or parallel to it: NaN) fails the depth test: there the point is
+    undetermined and the track is rejected as before (measured: admitting such lines made the
+    corridor's forward-motion lines worse, docs/backend.md).
+    """
+    n = len(segments)
+    pixels = np.ones((n, 2, 3))
+    pixels[:, 0, :2] = segments[:, 0:2]
+    pixels[:, 1, :2] = segments[:, 2:4]
+    rays = np.einsum("nij,nkj->nki", rotations, pixels @ _k_inv(K).T)
+    along = np.abs(rays @ d) / np.linalg.norm(rays, axis=2)
+    conditioned = along <= math.cos(math.radians(config.min_depth_ray_angle_deg))
+    failing = ~(depths >= config.min_depth_m)  # True where NaN
+    if np.any(failing & ~conditioned):
+        raise _GrazingDepth
+    behind = np.any(failing & conditioned, axis=1)
+    return np.flatnonzero(behind) if behind.any() else None
+
+
+class _GrazingDepth(Exception):
+    """A grazing endpoint fails the depth test (:func:`_views_behind`)."""
+
+
 def triangulate_line(
     K: np.ndarray,  # noqa: N803
     world_R_camera: np.ndarray,
@@ -674,41 +708,61 @@ def triangulate_line(
         status, _ = information_status(d, m)
         if status is not TriangulationStatus.OK:
             return result(status, d, m, angle)
-    while True:
-        if config.refine_iterations > 0:
-            d, m = _refine_line(
-                K,
-                rotations[inliers],
-                centres[inliers],
-                segments[inliers],
-                d,
-                m,
-                config.refine_iterations,
-            )
-        errors = reprojection.worst(d, m)
-        inlier_errors = np.where(inliers, errors, -np.inf)
-        worst = int(np.argmax(inlier_errors))
-        if inlier_errors[worst] <= config.max_reprojection_px:
+    while True:  # views with large errors, then views that see the line behind them
+        while True:
+            if config.refine_iterations > 0:
+                d, m = _refine_line(
+                    K,
+                    rotations[inliers],
+                    centres[inliers],
+                    segments[inliers],
+                    d,
+                    m,
+                    config.refine_iterations,
+                )
+            errors = reprojection.worst(d, m)
+            inlier_errors = np.where(inliers, errors, -np.inf)
+            worst = int(np.argmax(inlier_errors))
+            if inlier_errors[worst] <= config.max_reprojection_px:
+                break
+            if (n - inliers.sum()) + 1 > max_rejected or inliers.sum() - 1 < config.min_views:
+                return result(TriangulationStatus.LARGE_ERROR, d, m, angle)
+            inliers[worst] = False
+            angle = max_plane_angle_deg(planes[inliers, :3])
+            if angle < config.min_plane_angle_deg:
+                return result(TriangulationStatus.SMALL_ANGLE, d, m, angle)
+            d, m = _conditioned_line(planes[inliers], centre, scale)
+            if not np.all(np.isfinite(d)):
+                return result(TriangulationStatus.DEGENERATE, angle=angle)
+        # Again at the refined line: a wrong linear solution can look certain (measured:
+        # forward motion towards a distant vertical line gave a linear solution 86° off that
+        # passed).
+        status, uncertainty = information_status(d, m)
+        if status is not TriangulationStatus.OK:
+            return result(status, d, m, angle, uncertainty=uncertainty)
+        lambdas, depths = endpoint_points_on_line(
+            K, rotations[inliers], centres[inliers], segments[inliers], d, m
+        )
+        try:
+            behind = _views_behind(K, rotations[inliers], segments[inliers], d, depths, config)
+        except _GrazingDepth:
+            return result(TriangulationStatus.NEGATIVE_DEPTH, d, m, angle)
+        if behind is None:
             break
-        if (n - inliers.sum()) + 1 > max_rejected or inliers.sum() - 1 < config.min_views:
-            return result(TriangulationStatus.LARGE_ERROR, d, m, angle)
-        inliers[worst] = False
+        # A view that fits the line's image but sees it behind the camera is a wrong
+        # association (measured: one such view, 20–26° rays, rejected a line of 183 correct
+        # views): dropped like a view with a large error, within the same budget.
+        dropped = np.flatnonzero(inliers)[behind]
+        if ((n - inliers.sum()) + len(dropped) > max_rejected
+                or inliers.sum() - len(dropped) < config.min_views):
+            return result(TriangulationStatus.NEGATIVE_DEPTH, d, m, angle)
+        inliers[dropped] = False
         angle = max_plane_angle_deg(planes[inliers, :3])
         if angle < config.min_plane_angle_deg:
             return result(TriangulationStatus.SMALL_ANGLE, d, m, angle)
         d, m = _conditioned_line(planes[inliers], centre, scale)
         if not np.all(np.isfinite(d)):
             return result(TriangulationStatus.DEGENERATE, angle=angle)
-    # Again at the refined line: a wrong linear solution can look certain (measured: forward
-    # motion towards a distant vertical line gave a linear solution 86° off that passed).
-    status, uncertainty = information_status(d, m)
-    if status is not TriangulationStatus.OK:
-        return result(status, d, m, angle, uncertainty=uncertainty)
-    lambdas, depths = endpoint_points_on_line(
-        K, rotations[inliers], centres[inliers], segments[inliers], d, m
-    )
-    if not np.all(np.isfinite(depths)) or depths.min() < config.min_depth_m:
-        return result(TriangulationStatus.NEGATIVE_DEPTH, d, m, angle)
     p0 = np.array(_cross3(d.tolist(), m.tolist()))
     extent = np.array([p0 + lambdas.min() * d, p0 + lambdas.max() * d])
     return result(TriangulationStatus.OK, d, m, angle, extent, uncertainty)

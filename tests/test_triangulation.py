@@ -315,3 +315,39 @@ def test_forward_corridor_lines_claiming_a_small_sigma_are_weak():
     by_id = refine_log(log.header, log.frames).line_map.line_by_id()
     for track in (52, 124):
         assert track not in by_id or by_id[track].quality == "weak", track
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_view_that_sees_the_line_behind_it_is_dropped(seed):
+    """Named case: a wrong association that fits the line's image — a segment on the line's
+    image line beyond its vanishing point, whose rays meet the 3D line behind the camera. The
+    old depth test rejected the whole track (the reference, checked; measured: one such view
+    rejected a 2000-frame log's line of 183 correct views); now that view is dropped like a
+    view with a large error and the line is triangulated from the others."""
+    import tests._triangulation_reference as reference
+    from tests._backend_scenes import project_point
+
+    rng = np.random.default_rng(seed)
+    direction = np.array([1.0, 0.3, 0.2]) / np.linalg.norm([1.0, 0.3, 0.2])
+    p0 = np.array([0.1, -0.2, 0.3])
+    p, q = p0 - 0.8 * direction, p0 + 0.8 * direction
+    poses = orbit_poses(12, radius=6.0, arc=0.8)
+    R = np.array([pose.rotation().matrix() for pose in poses])  # noqa: N806
+    t = np.array([pose.translation() for pose in poses])
+    s = np.array([np.r_[project_point(CAMERA, pose, p), project_point(CAMERA, pose, q)]
+                  for pose in poses]) + rng.normal(scale=0.5, size=(12, 4))
+    K = CAMERA.calibration().K()  # noqa: N806
+    wrong = 5
+    lam = np.linspace(-40.0, 40.0, 8001)
+    depth = (p0 + lam[:, None] * direction - t[wrong]) @ R[wrong][:, 2]
+    behind = lam[depth < -1.0]
+    near = behind[np.argmin(np.abs(behind))]
+    ends = [p0 + near * direction, p0 + (near + np.sign(near)) * direction]
+    camera_points = [R[wrong].T @ (x - t[wrong]) for x in ends]
+    assert all(x[2] < 0 for x in camera_points)  # precondition: both behind camera `wrong`
+    s[wrong] = np.concatenate([(K @ (x / x[2]))[:2] for x in camera_points])
+    assert reference.triangulate_line(K, R, t, s).status.value == "negative_depth"
+    result = triangulate_line(K, R, t, s)
+    assert result.status is TriangulationStatus.OK
+    assert not result.inliers[wrong] and result.inliers.sum() == 11
+    assert line_angle_deg(result.direction, direction) < 0.5

@@ -62,6 +62,38 @@ def call_both(name, *args, **kwargs):
     return outcomes[1][1] if outcomes[1][0] == "ok" else None
 
 
+#: (reference status NEGATIVE_DEPTH, new status) pairs seen: the depth test's change
+DEPTH_CHANGES: list[tuple[str, str]] = []
+
+
+def call_triangulate(K, R, t, s, config=None, **kwargs):  # noqa: N803
+    """``triangulate_line`` bit for bit as the reference, except where the reference failed the
+    depth test (then the whole track): since then a view whose endpoint ray, at least
+    ``min_depth_ray_angle_deg`` off the line, meets it behind the camera is dropped within the
+    rejection budget. There the new result is checked on its own: its inliers fit and see the
+    line in front, and at most the budget is out."""
+    args = (K, R, t, s) if config is None else (K, R, t, s, config)
+    expected = ref.triangulate_line(*args, **kwargs)
+    got = new.triangulate_line(*args, **kwargs)
+    if expected.status is not ref.TriangulationStatus.NEGATIVE_DEPTH:
+        assert_same(expected, got)
+        return got
+    DEPTH_CHANGES.append((expected.status.value, got.status.value))
+    config = config or new.TriangulationConfig()
+    if got.status is not new.TriangulationStatus.OK:
+        # rejected all the same, or by another gate after dropping views: the line may differ
+        return got
+    n = len(s)
+    inliers = got.inliers
+    assert n - inliers.sum() <= int(np.floor(config.max_rejected_fraction * n))
+    R_in, t_in, s_in = np.asarray(R)[inliers], np.asarray(t)[inliers], np.asarray(s)[inliers]  # noqa: N806
+    errors = ref.reprojection_errors_px(K, R_in, t_in, s_in, got.direction, got.moment)
+    assert np.max(errors) <= config.max_reprojection_px
+    _, depths = ref.endpoint_points_on_line(K, R_in, t_in, s_in, got.direction, got.moment)
+    assert np.all(depths >= config.min_depth_m)  # every inlier sees the line in front
+    return got
+
+
 def _arrays(poses):
     return (
         np.array([p.rotation().matrix() for p in poses]),
@@ -117,10 +149,10 @@ def test_triangulate_line_and_consensus_on_real_tracks():
         solve = np.unique(np.linspace(0, len(s) - 1, min(len(s), 25)).round().astype(int))
         for config in _configs()[: 2 if k % 3 else 4]:
             for precheck in (True, False):
-                res = call_both("triangulate_line", K, R[solve], t[solve], s[solve], config,
+                res = call_triangulate(K, R[solve], t[solve], s[solve], config,
                                 information_views=(R, t, s), precheck=precheck)
                 statuses.add(res.status)
-            call_both("triangulate_line", K, R, t, s, config)
+            call_triangulate(K, R, t, s, config)
         frames = np.arange(len(s)) // 2
         call_both("consensus_inliers", K, R, t, s, new.TriangulationConfig(), frames)
         call_both("consensus_inliers", K, R, t, s, new.TriangulationConfig(), None, 5)
@@ -168,8 +200,8 @@ def test_random_scenes(seed):
         d = (q - p) / np.linalg.norm(q - p)
         m = np.cross(p, d)
         for config in _configs():
-            call_both("triangulate_line", K, R, t, s, config)
-            call_both("triangulate_line", K, R[: max(2, n_views // 2)], t[: max(2, n_views // 2)],
+            call_triangulate(K, R, t, s, config)
+            call_triangulate(K, R[: max(2, n_views // 2)], t[: max(2, n_views // 2)],
                       s[: max(2, n_views // 2)], config, information_views=(R, t, s))
         call_both("consensus_inliers", K, R, t, s)
         call_both("reprojection_errors_px", K, R, t, s, d, m)
@@ -199,7 +231,7 @@ def test_degenerate_line_through_a_camera_centre():
     obs = observe(CAMERA, poses, np.array([[p, q]]))[:, 0]
     m = np.cross(p, d)
     for config in _configs():
-        call_both("triangulate_line", CAMERA.K, R, t, obs, config)
+        call_triangulate(CAMERA.K, R, t, obs, config)
     call_both("consensus_inliers", CAMERA.K, R, t, obs)
     call_both("backprojection_planes", CAMERA.K, R, t, obs)
     call_both("reprojection_errors_px", CAMERA.K, R, t, obs, d, m)
@@ -221,7 +253,7 @@ def test_degenerate_line_parallel_to_the_motion():
     p, q = p + np.array([0, 8.0, 0]), q + np.array([0, 8.0, 0])
     obs = observe(CAMERA, poses, np.array([[p, q]]))[:, 0]
     for config in _configs():
-        res = call_both("triangulate_line", CAMERA.K, R, t, obs, config)
+        res = call_triangulate(CAMERA.K, R, t, obs, config)
         assert res.status is not new.TriangulationStatus.OK
     m = np.cross(p, direction)
     call_both("line_uncertainty", CAMERA.K, R, t, obs, direction, m, 1.0)
@@ -235,9 +267,9 @@ def test_min_views_and_too_few_views():
     obs = observe(CAMERA, poses, segments)
     for j in range(3):
         for config in _configs():
-            call_both("triangulate_line", CAMERA.K, R, t, obs[:, j], config)  # n = min_views
-            call_both("triangulate_line", CAMERA.K, R[:2], t[:2], obs[:2, j], config)
-            call_both("triangulate_line", CAMERA.K, R[:1], t[:1], obs[:1, j], config)
+            call_triangulate(CAMERA.K, R, t, obs[:, j], config)  # n = min_views
+            call_triangulate(CAMERA.K, R[:2], t[:2], obs[:2, j], config)
+            call_triangulate(CAMERA.K, R[:1], t[:1], obs[:1, j], config)
         call_both("consensus_inliers", CAMERA.K, R[:1], t[:1], obs[:1, j])
         call_both("consensus_inliers", CAMERA.K, R[:2], t[:2], obs[:2, j])
 
@@ -256,7 +288,7 @@ def test_zero_length_and_nan_segments():
     nan[2, 1] = np.nan
     for s in (zero, all_zero, nan):
         for config in _configs():
-            call_both("triangulate_line", CAMERA.K, R, t, s, config)
+            call_triangulate(CAMERA.K, R, t, s, config)
         call_both("consensus_inliers", CAMERA.K, R, t, s)
         call_both("backprojection_planes", CAMERA.K, R, t, s)
         call_both("reprojection_errors_px", CAMERA.K, R, t, s, d, m)
