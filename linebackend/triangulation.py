@@ -708,6 +708,20 @@ def triangulate_line(
         status, _ = information_status(d, m)
         if status is not TriangulationStatus.OK:
             return result(status, d, m, angle)
+    def drop(views, over_budget: TriangulationStatus, d, m, angle):
+        """Drop ``views`` from the inliers and solve again: (d, m, angle), or the failure."""
+        if (n - inliers.sum()) + len(views) > max_rejected or (
+                inliers.sum() - len(views) < config.min_views):
+            return result(over_budget, d, m, angle)
+        inliers[views] = False
+        angle = max_plane_angle_deg(planes[inliers, :3])
+        if angle < config.min_plane_angle_deg:
+            return result(TriangulationStatus.SMALL_ANGLE, d, m, angle)
+        d, m = _conditioned_line(planes[inliers], centre, scale)
+        if not np.all(np.isfinite(d)):
+            return result(TriangulationStatus.DEGENERATE, angle=angle)
+        return d, m, angle
+
     while True:  # views with large errors, then views that see the line behind them
         while True:
             if config.refine_iterations > 0:
@@ -725,15 +739,10 @@ def triangulate_line(
             worst = int(np.argmax(inlier_errors))
             if inlier_errors[worst] <= config.max_reprojection_px:
                 break
-            if (n - inliers.sum()) + 1 > max_rejected or inliers.sum() - 1 < config.min_views:
-                return result(TriangulationStatus.LARGE_ERROR, d, m, angle)
-            inliers[worst] = False
-            angle = max_plane_angle_deg(planes[inliers, :3])
-            if angle < config.min_plane_angle_deg:
-                return result(TriangulationStatus.SMALL_ANGLE, d, m, angle)
-            d, m = _conditioned_line(planes[inliers], centre, scale)
-            if not np.all(np.isfinite(d)):
-                return result(TriangulationStatus.DEGENERATE, angle=angle)
+            solved = drop([worst], TriangulationStatus.LARGE_ERROR, d, m, angle)
+            if isinstance(solved, TriangulationResult):
+                return solved
+            d, m, angle = solved
         # Again at the refined line: a wrong linear solution can look certain (measured:
         # forward motion towards a distant vertical line gave a linear solution 86° off that
         # passed).
@@ -752,17 +761,11 @@ def triangulate_line(
         # A view that fits the line's image but sees it behind the camera is a wrong
         # association (measured: one such view, 20–26° rays, rejected a line of 183 correct
         # views): dropped like a view with a large error, within the same budget.
-        dropped = np.flatnonzero(inliers)[behind]
-        if ((n - inliers.sum()) + len(dropped) > max_rejected
-                or inliers.sum() - len(dropped) < config.min_views):
-            return result(TriangulationStatus.NEGATIVE_DEPTH, d, m, angle)
-        inliers[dropped] = False
-        angle = max_plane_angle_deg(planes[inliers, :3])
-        if angle < config.min_plane_angle_deg:
-            return result(TriangulationStatus.SMALL_ANGLE, d, m, angle)
-        d, m = _conditioned_line(planes[inliers], centre, scale)
-        if not np.all(np.isfinite(d)):
-            return result(TriangulationStatus.DEGENERATE, angle=angle)
+        solved = drop(np.flatnonzero(inliers)[behind], TriangulationStatus.NEGATIVE_DEPTH,
+                      d, m, angle)
+        if isinstance(solved, TriangulationResult):
+            return solved
+        d, m, angle = solved
     p0 = np.array(_cross3(d.tolist(), m.tolist()))
     extent = np.array([p0 + lambdas.min() * d, p0 + lambdas.max() * d])
     return result(TriangulationStatus.OK, d, m, angle, extent, uncertainty)
