@@ -87,6 +87,10 @@ class BatchConfig:
     #: the third round (one readmission of 11.7 k observations) took a whole LM of 0.29 s of the
     #: batch's 2.6 s.
     local_round_fraction: float | None = 1e-3
+    #: Frames per ``ISAM2.update`` of the online pass that starts the batch from the iSAM2
+    #: estimate (``batch_init=isam2``; :attr:`linebackend.isam.IsamConfig.update_every`): the
+    #: batch needs that pass's end, not a map after every frame. 1: the iSAM2 mode's pass.
+    online_update_every: int = 2
     fix_poses: bool = False
     fixed_pose_sigma: float = 1e-9
     covariances: bool = False

@@ -45,6 +45,7 @@ along the map's scale, which the odometry alone fixes.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import re
 import time
@@ -60,6 +61,7 @@ from linebackend.factors.keys import copy_value, line_u_key, line_w_key, pose_ke
 from linebackend.graph import (
     CHI2_2DOF,
     GraphBuilder,
+    GraphIncrement,
     gauss_newton_pose_steps,
     refine_moving_landmarks,
 )
@@ -117,6 +119,15 @@ class IsamConfig:
     online_outlier_chi2: float | None = None
     readmit_chi2: float = CHI2_2DOF[0.99]
     full_gate_every: int = 10
+    #: Frames per ``ISAM2.update`` (1: one per frame, the online mode). With k > 1 the frames
+    #: in between are staged: each is built at the estimate plus the staged frames' values
+    #: (the pose guesses and the lines triangulated since), and one update adds them all,
+    #: followed by the online gate on all their observations (the full gate when a multiple of
+    #: ``full_gate_every`` frames was reached); ``relinearize_skip`` then counts frames, not
+    #: updates (iSAM2 gets ``relinearize_skip // k``). For the batch mode's online pass
+    #: (:attr:`linebackend.batch.BatchConfig.online_update_every`), whose result is the LM's
+    #: starting point: the map between updates is not needed there.
+    update_every: int = 1
     final_relinearizations: int = 30
     final_relative_tol: float = 1e-5
     #: LM stops when an accepted step lowers the cost (½ χ²) by less than this: the estimate
@@ -229,7 +240,7 @@ def isam2_params(config: IsamConfig, stiff: bool = False) -> gtsam.ISAM2Params:
         factorization = Factorization.QR if stiff else Factorization.CHOLESKY
     params = gtsam.ISAM2Params()
     params.setRelinearizeThreshold(config.relinearize_threshold)
-    params.relinearizeSkip = config.relinearize_skip
+    params.relinearizeSkip = max(1, config.relinearize_skip // max(1, config.update_every))
     params.setFactorization(factorization.value)
     params.findUnusedFactorSlots = False
     return params
@@ -292,6 +303,47 @@ class _EstimateReader:
         if value is None:
             value = self._cache[key] = self._isam.calculateEstimateRot2(key)
         return value
+
+
+class _StagedView:
+    """The estimate (``gtsam.Values`` or :class:`_EstimateReader`) with staged values on top.
+
+    The values of the frames staged for the next update (:attr:`IsamConfig.update_every`):
+    their poses' guesses and the lines triangulated in them, not yet in iSAM2. The methods
+    are those of :class:`_EstimateReader`.
+    """
+
+    __slots__ = ("_base", "_staged")
+
+    def __init__(self, base, staged: gtsam.Values) -> None:
+        self._base = base
+        self._staged = staged
+
+    def exists(self, key: int) -> bool:
+        return self._staged.exists(key) or self._base.exists(key)
+
+    def atPose3(self, key: int) -> gtsam.Pose3:  # noqa: N802 - the gtsam.Values name
+        source = self._staged if self._staged.exists(key) else self._base
+        return source.atPose3(key)
+
+    def atRot3(self, key: int) -> gtsam.Rot3:  # noqa: N802
+        source = self._staged if self._staged.exists(key) else self._base
+        return source.atRot3(key)
+
+    def atRot2(self, key: int) -> gtsam.Rot2:  # noqa: N802
+        source = self._staged if self._staged.exists(key) else self._base
+        return source.atRot2(key)
+
+
+@dataclass(eq=False)
+class _Stage:
+    """Frames built but not yet added to iSAM2 (:attr:`IsamConfig.update_every` > 1)."""
+
+    records: list[int]
+    values: gtsam.Values
+    new_landmarks: list[int]
+    frames: int = 0
+    build_seconds: float = 0.0
 
 
 def removal_update_params(graph: gtsam.NonlinearFactorGraph,
@@ -391,6 +443,10 @@ class IsamRunner:
         self.warnings: list[str] = []
         self._pending_removals: list[int] = []
         self._frames_done = 0
+        if config.update_every < 1:
+            raise ValueError(f"update_every must be at least 1, got {config.update_every}")
+        #: the frames staged for the next update (update_every > 1)
+        self._stage: _Stage | None = None
         #: the estimate at the last online full gate, and the landmarks that lost an
         #: observation to a gate since (see :meth:`_gate_moved`)
         self._gated_estimate = gtsam.Values()
@@ -435,17 +491,67 @@ class IsamRunner:
     # -- the per-frame step ------------------------------------------------------------------------
 
     def step(self, frame: Frame) -> UpdateStats:
-        """Process one frame; returns its timing."""
+        """Process one frame; returns its timing.
+
+        With :attr:`IsamConfig.update_every` = k > 1 the frame is staged, and every k-th
+        frame's step adds the staged ones in one update (and gates); a staged frame's stats
+        have no update (``update_seconds`` 0, no variables relinearised).
+        """
         if self._finished:
             raise RuntimeError("IsamRunner.step after finish(): the run is over")
         start = time.perf_counter()
-        increment = self.builder.add_frame(frame, self._view())
+        stage = self._stage
+        view = self._view() if stage is None else _StagedView(self._view(), stage.values)
+        increment = self.builder.add_frame(frame, view)
+        if self.config.update_every == 1:
+            return self._flush(int(frame.frame), increment, start)
+        if stage is None:
+            stage = self._stage = _Stage(records=[], values=gtsam.Values(), new_landmarks=[])
+        stage.records.extend(increment.records)
+        stage.values.insert(increment.values)
+        stage.new_landmarks.extend(increment.new_landmarks)
+        stage.frames += 1
+        if stage.frames >= self.config.update_every:
+            return self._flush_stage(int(frame.frame), start)
+        stats = UpdateStats(
+            frame=int(frame.frame), update_seconds=0.0, step_seconds=time.perf_counter() - start,
+            new_factors=len(increment.records), removed_factors=0,
+            variables=self.isam.getLinearizationPoint().size(), relinearized=0, reeliminated=0,
+            batch_reorder=False, full_relinearisation=False,
+        )
+        self.updates.append(stats)
+        return stats
+
+    def _flush_stage(self, frame: int | None = None,
+                     start: float | None = None) -> UpdateStats | None:
+        """Add the staged frames to iSAM2 in one update and gate them (none staged: no-op).
+
+        ``frame``: the frame whose step this is; ``None`` at the end of the pass
+        (:meth:`finish`, :meth:`hand_over`): the stats of the last staged frame's step are
+        replaced by the update's, its step time included.
+        """
+        stage, self._stage = self._stage, None
+        if stage is None:
+            return None
+        increment = GraphIncrement(records=stage.records, values=stage.values,
+                                   new_landmarks=stage.new_landmarks)
+        if frame is not None:
+            return self._flush(frame, increment, start, frames=stage.frames)
+        last = self.updates.pop()
+        stats = self._flush(last.frame, increment, time.perf_counter(), frames=stage.frames)
+        stats = self.updates[-1] = dataclasses.replace(
+            stats, step_seconds=stats.step_seconds + last.step_seconds)
+        return stats
+
+    def _flush(self, frame: int, increment: GraphIncrement, start: float,
+               frames: int = 1) -> UpdateStats:
+        """One update with ``increment`` (``frames`` frames' factors and values), then gates."""
         graph = increment.graph(self.builder)
         removals = self._pending_removals
         self._pending_removals = []
         linearisations = self.builder.batch.linearisations
         t0 = time.perf_counter()
-        recent_poses = {pose_key(f) for f in self.builder.frames[-2:]}
+        recent_poses = {pose_key(f) for f in self.builder.frames[-(frames + 1):]}
         result = self._update(
             graph, increment.values, increment.records, removals, increment.new_landmarks,
             recent_poses=recent_poses,
@@ -453,10 +559,12 @@ class IsamRunner:
         update_seconds = time.perf_counter() - t0
         linearisations = self.builder.batch.linearisations - linearisations
         self._estimate_changed()
-        self._frames_done += 1
+        done_before = self._frames_done
+        self._frames_done += frames
         if self.config.outlier_gate:
             gate_start = time.perf_counter()
-            full = self._frames_done % self.config.full_gate_every == 0
+            every = self.config.full_gate_every
+            full = self._frames_done // every > done_before // every
             if full:
                 self._gate_moved()
             else:
@@ -467,7 +575,7 @@ class IsamRunner:
         reeliminated = result.getVariablesReeliminated() if result is not None else variables
         batch_reorder = bool(result.getBatchReorderTriggered()) if result is not None else True
         stats = UpdateStats(
-            frame=int(frame.frame),
+            frame=frame,
             update_seconds=update_seconds,
             step_seconds=time.perf_counter() - start,
             new_factors=len(increment.records),
@@ -494,6 +602,7 @@ class IsamRunner:
         ``final_local_round_fraction`` of the observations refines only the landmarks it
         changed (:meth:`_converge_locally`). Then :meth:`_pose_steps` (σ > 0 logs).
         """
+        self._flush_stage()  # the last staged frames (update_every > 1): the online pass's end
         start = time.perf_counter()
         self._finishing = True
         try:
@@ -552,6 +661,7 @@ class IsamRunner:
         :meth:`finish`). The last triangulation attempts are the batch's to make, at its
         converged poses (:meth:`GraphBuilder.initialise_remaining`).
         """
+        self._flush_stage()  # the last staged frames (update_every > 1)
         self._readmit_queued()
         self._pending_removals = []
         self.estimate = self.isam.calculateEstimate()

@@ -453,7 +453,11 @@ def refine_frames(
     use_isam = mode is Mode.ISAM2 or (mode is Mode.BATCH and config.batch_init is BatchInit.ISAM2)
     t0 = time.perf_counter()
     if use_isam:
-        runner = IsamRunner(builder, config.isam)
+        isam_config = config.isam
+        if mode is Mode.BATCH:
+            isam_config = dataclasses.replace(
+                isam_config, update_every=config.batch.online_update_every)
+        runner = IsamRunner(builder, isam_config)
         for count, frame in enumerate(frames, start=1):
             runner.step(frame)
             if progress is not None:

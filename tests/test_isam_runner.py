@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import gtsam
 import numpy as np
 import pytest
 
+from linebackend.batch import BatchConfig
 from linebackend.datasets.synthetic import ObservationConfig, simulate
+from linebackend.evaluation import evaluate_map
 from linebackend.factors.keys import line_u_key, pose_key
 from linebackend.graph import GraphBuilder
-from linebackend.isam import IsamRunner, _EstimateReader
+from linebackend.isam import IsamConfig, IsamRunner, _EstimateReader, isam2_params
 from linebackend.levenberg_marquardt import bound_block_steps
+from linebackend.pipeline import Mode, RefineConfig, refine_log
 
 
 @pytest.fixture(scope="module")
@@ -463,3 +468,100 @@ def test_an_observation_removed_again_after_an_online_readmission_waits_for_fini
         runner._finishing = False
     assert pair in builder._readmit
     builder._readmit.clear()
+
+
+# -- staged updates (IsamConfig.update_every > 1, the batch mode's online pass) -------------------
+
+
+def test_staged_frames_are_built_at_the_staged_values_and_all_reach_isam2(warehouse_log):
+    """k = 3: every frame after the first is built at a view holding the previous frame's pose
+    (staged or in iSAM2) with the value the builder guessed for it; one update per 3 frames
+    (the last one at the end of the pass); afterwards every active factor sits in its iSAM2
+    slot and every pose and landmark is in iSAM2 at the staged value iSAM2 started from."""
+    frames = warehouse_log.frames[:40]
+    builder = GraphBuilder(warehouse_log.header)
+    runner = IsamRunner(builder, IsamConfig(update_every=3))
+    guesses: dict[int, np.ndarray] = {}
+    created: list[int] = []
+    original = builder.add_frame
+
+    def add_frame(frame, estimate=None):
+        f = int(frame.frame)
+        if guesses:
+            previous = max(guesses)
+            assert estimate.exists(pose_key(previous))
+            if len(guesses) % 3:  # the previous frame is staged: its guess, not yet in iSAM2
+                assert not runner.isam.getLinearizationPoint().exists(pose_key(previous))
+                np.testing.assert_array_equal(estimate.atPose3(pose_key(previous)).matrix(),
+                                              guesses[previous])
+        for line_id in created:  # the landmarks triangulated in earlier (staged) frames
+            assert estimate.exists(line_u_key(line_id))
+        increment = original(frame, estimate)
+        guesses[f] = increment.values.atPose3(pose_key(f)).matrix()
+        created.extend(increment.new_landmarks)
+        return increment
+
+    builder.add_frame = add_frame
+    for frame in frames:
+        runner.step(frame)
+    assert created  # the test saw staged landmarks
+    updated = [u.frame for u in runner.updates if u.update_seconds > 0]
+    assert updated == [int(f.frame) for f in frames[2::3]]
+    runner._flush_stage()  # as hand_over and finish do: the last frame (40 = 13 × 3 + 1)
+    assert len(runner.updates) == len(frames)
+    assert runner.updates[-1].update_seconds > 0 and runner.updates[-1].frame == frames[-1].frame
+    theta = runner.isam.getLinearizationPoint()
+    factors = runner.isam.getFactorsUnsafe()
+    slots = [builder.records[i].graph_index for i in builder.active_records()]
+    assert min(slots) >= 0 and len(set(slots)) == len(slots)
+    for index in builder.active_records():
+        record = builder.records[index]
+        assert list(factors.at(record.graph_index).keys()) == list(record.factor.keys())
+    for frame in frames:
+        assert theta.exists(pose_key(int(frame.frame)))
+    for line_id in builder.landmarks():
+        assert theta.exists(line_u_key(line_id))
+
+
+def test_staged_full_gates_run_when_a_multiple_of_full_gate_every_is_reached(warehouse_log):
+    builder = GraphBuilder(warehouse_log.header)
+    runner = IsamRunner(builder, IsamConfig(update_every=3, full_gate_every=10))
+    full_at = []
+    original = runner._gate_moved
+
+    def gate_moved():
+        full_at.append(runner._frames_done)
+        original()
+
+    runner._gate_moved = gate_moved
+    for frame in warehouse_log.frames[:45]:
+        runner.step(frame)
+    assert full_at == [12, 21, 30, 42]  # the first update at or after 10, 20, 30, 40 frames
+
+
+def test_update_every_counts_relinearize_skip_in_frames():
+    assert isam2_params(IsamConfig(relinearize_skip=10, update_every=5)).relinearizeSkip == 2
+    assert isam2_params(IsamConfig(relinearize_skip=10, update_every=20)).relinearizeSkip == 1
+    assert isam2_params(IsamConfig(relinearize_skip=10)).relinearizeSkip == 10
+    with pytest.raises(ValueError, match="update_every"):
+        IsamRunner(GraphBuilder(simulate("room", frames=3, seed=0).header),
+                   IsamConfig(update_every=0))
+
+
+@pytest.mark.slow
+def test_batch_mode_from_staged_updates_is_as_accurate_as_from_frame_updates():
+    """The batch's online pass with 5 frames per update against one per frame, both against
+    the ground truth: the same lines determined, the trajectory and the lines as accurate."""
+    log = simulate("warehouse", frames=148, seed=3, config=ObservationConfig(outlier_rate=0.05))
+    reports = {}
+    for k in (1, 5):
+        config = RefineConfig(mode=Mode.BATCH,
+                              batch=dataclasses.replace(BatchConfig(), online_update_every=k))
+        result = refine_log(log.header, log.frames, config=config)
+        reports[k] = evaluate_map(result.line_map, log.groundtruth,
+                                  log=(log.header, log.frames))
+        assert sum(1 for u in result.update_seconds if u > 0) == -(-148 // k)  # 148 = 29 × 5 + 3
+    one, five = reports[1], reports[5]
+    assert five.estimable_coverage >= one.estimable_coverage - 0.02
+    assert five.ate_rmse_m <= 1.2 * one.ate_rmse_m + 0.005
+    assert five.line_angle_deg_median_estimable <= 1.2 * one.line_angle_deg_median_estimable + 0.05

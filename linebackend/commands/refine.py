@@ -47,6 +47,12 @@ def add_parser(subparsers) -> None:
         "--fix-poses", action="store_true", help="batch mode: refine the lines only"
     )
     parser.add_argument(
+        "--online-update-every", type=int, default=BatchConfig().online_update_every,
+        metavar="K",
+        help="batch mode from the iSAM2 estimate: frames per iSAM2 update of the online pass "
+        f"(default {BatchConfig().online_update_every}; 1: one per frame, as the isam2 mode)",
+    )
+    parser.add_argument(
         "--robust",
         choices=[k.value for k in RobustKernel],
         default=RobustKernel.HUBER.value,
@@ -63,10 +69,13 @@ def run(args: argparse.Namespace) -> int:
     """Translate the arguments, refine, write, print a one-line summary."""
     if args.pixel_sigma is not None and not args.pixel_sigma > 0:
         raise InputError(f"--pixel-sigma must be > 0, got {args.pixel_sigma}")
+    if args.online_update_every < 1:
+        raise InputError(f"--online-update-every must be >= 1, got {args.online_update_every}")
     config = RefineConfig(
         mode=Mode(args.mode),
         graph=GraphConfig(robust_kernel=RobustKernel(args.robust), pixel_sigma=args.pixel_sigma),
-        batch=dataclasses.replace(BatchConfig(), fix_poses=args.fix_poses),
+        batch=dataclasses.replace(BatchConfig(), fix_poses=args.fix_poses,
+                                  online_update_every=args.online_update_every),
         batch_init=BatchInit(args.batch_init),
         covariances=args.covariances,
         record_iterations=bool(args.rrd or args.spawn) and args.mode == Mode.BATCH.value,
