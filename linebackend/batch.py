@@ -74,6 +74,10 @@ class BatchConfig:
     #: the iSAM2 mode's ``final_pose_steps``; 0: none). Not with ``fix_poses``, nor on a log
     #: weighted with the tiny σ floor (σ = 0).
     pose_steps: int = 2
+    #: see :attr:`linebackend.levenberg_marquardt.LMParams.stall_relative_tol` (``None``: off;
+    #: not on a log weighted with the tiny σ floor), as the iSAM2 mode's
+    #: ``final_stall_relative_tol``
+    stall_relative_tol: float | None = 1e-3
     outlier_rounds: int = 2
     outlier_chi2: float = CHI2_2DOF[0.999]
     readmit_chi2: float = CHI2_2DOF[0.99]
@@ -146,6 +150,7 @@ def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, fra
     """LM (:mod:`linebackend.levenberg_marquardt`); appends the cost after every iteration."""
     pose_keys = [pose_key(f) for f in frames]
     bound_step = _line_step_bound(config, lines)
+    stiff = builder is not None and builder.pixel_sigma < builder.gate_sigma
 
     def poses_settled(delta: gtsam.VectorValues) -> bool:
         tol = config.pose_step_tol
@@ -161,6 +166,7 @@ def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, fra
             absolute_error_tol=config.absolute_error_tol,
             lambda_schedule=config.lambda_schedule,
             diagonal_damping=config.diagonal_damping,
+            stall_relative_tol=None if stiff else config.stall_relative_tol,
         ),
         on_iteration=on_iteration,
         frozen=frozen,

@@ -147,6 +147,12 @@ class IsamConfig:
     #: tolerance alone stopped LM while the trajectory still moved, ATE 1.90 cm instead of
     #: 1.72 cm at the optimum.)
     final_pose_step_tol: float = float("inf")
+    #: The final LM stops after 3 accepted steps in a row that each lowered the cost by at
+    #: most this fraction of it (:attr:`LMParams.stall_relative_tol`; ``None``: off; not on a
+    #: log weighted with the tiny σ floor): a crawl of weakly determined lines (measured,
+    #: docs/backend.md "The final LM's crawl"); the gate rounds and the pose steps after it
+    #: finish the convergence.
+    final_stall_relative_tol: float | None = 1e-3
     #: λ schedule of the final LM (see :class:`LMParams`): Nielsen's does not alternate
     #: between rejected undamped and accepted damped steps (measured: half the solves).
     #: ``None``: GTSAM's ("fixed") for a log weighted with the tiny σ floor (σ = 0), where
@@ -717,6 +723,7 @@ class IsamRunner:
             diagonal_damping=self.config.final_diagonal_damping,
             lambda_schedule=self.config.final_lambda_schedule or (
                 "fixed" if self._stiff else "nielsen"),
+            stall_relative_tol=None if self._stiff else self.config.final_stall_relative_tol,
         )
         try:
             lm = levenberg_marquardt(graph, values, params, frozen=self.builder.batch.frozen,

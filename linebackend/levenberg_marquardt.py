@@ -59,6 +59,12 @@ class LMParams:
     #: log's first round 13 iterations instead of 8; after poorly modelled steps only, that
     #: log is unchanged and the 2000-frame log's first round 22 → 6).
     refine_below_fidelity: float = 0.5
+    #: Stop ("stalled") after ``stall_iterations`` accepted steps in a row that each lowered
+    #: the cost by at most this fraction of it (``None``: off): a crawl along a curved valley
+    #: of weakly determined variables, which the caller finishes otherwise (e.g. the pose
+    #: steps after the final LM).
+    stall_relative_tol: float | None = None
+    stall_iterations: int = 3
 
 
 @dataclass
@@ -69,7 +75,7 @@ class LMResult:
     iterations: int
     error: float
     costs: list[float] = field(default_factory=list)
-    #: Why it stopped: "converged", "max_iterations" or "lambda_upper_bound".
+    #: Why it stopped: "converged", "stalled", "max_iterations" or "lambda_upper_bound".
     stop: str = "converged"
     #: Damped linear systems solved (accepted and rejected trial steps).
     solves: int = 0
@@ -183,6 +189,7 @@ def levenberg_marquardt(
     units = {dim: gtsam.noiseModel.Unit.Create(dim)
              for dim in {start_zero.at(key).shape[0] for key in keys}}
     ordering = None
+    small_in_a_row = 0
     while result.iterations < params.max_iterations:
         with frozen(values):
             linear = graph.linearize(values)
@@ -251,5 +258,11 @@ def levenberg_marquardt(
         if error <= 0.0 or small or decrease <= params.relative_error_tol * previous:
             result.values, result.error, result.stop = values, error, "converged"
             return result
+        if params.stall_relative_tol is not None:
+            small_in_a_row = (small_in_a_row + 1
+                              if decrease <= params.stall_relative_tol * previous else 0)
+            if small_in_a_row >= params.stall_iterations:
+                result.values, result.error, result.stop = values, error, "stalled"
+                return result
     result.values, result.error, result.stop = values, error, "max_iterations"
     return result

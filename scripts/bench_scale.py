@@ -1,7 +1,7 @@
 """Speed at scale (issue 12): ``linebackend refine --mode isam2`` against the C++ point pipeline.
 
 Usage: python scripts/bench_scale.py [--frames 500 1000 2000 4000] [--repeats 1]
-           [--cache /tmp/linebackend_bench_scale] [--out DIR]
+           [--cache /tmp/linebackend_bench_scale] [--out DIR] [--batch]
 
 Logs of the growing warehouse scene (``linebackend simulate --scene warehouse --frames N``: about
 one block of pallet racks per 360 frames, lines leave view and come back, the aisles tour closes
@@ -13,12 +13,15 @@ from outside: wall time from start to exit, and the child's own peak RSS (``ru_m
 - ``linebackend refine LOG --mode isam2 --out M.json --quiet`` (whatever backend is installed);
 - ``scripts/point_pipeline.py LOG GT`` (C++ projection factors, same frames and pose factors);
 - a *base* process that imports gtsam and linebackend and reads the log (its peak RSS is the
-  base of the memory per observation).
+  base of the memory per observation);
+- with ``--batch``: ``linebackend refine LOG --mode batch`` too (columns ``batch s`` and
+  ``batch / refine``, and the check of issue 12: batch ≤ the iSAM2 mode at every size).
 
-With ``--repeats R`` the runs go line, point, line, point, … per size and the table holds
-medians. Observations are the log's associated segments (track id ≥ 0), what the line backend
-is given. Written to ``--out``: ``bench_scale.json`` (every run, the table, the checks, the
-backend's commit, the load average), ``bench_scale.md`` (the table) and ``bench_scale.png``
+With ``--repeats R`` the runs go line, (batch,) point, line, (batch,) point, … per size and the
+table holds medians. Observations are the log's associated segments (track id ≥ 0), what the
+line backend is given. Written to ``--out``: ``bench_scale.json`` (every run, the table, the
+checks, the backend's commit, the load average), ``bench_scale.md`` (the table) and
+``bench_scale.png``
 (frames against ms per frame, both pipelines; needs matplotlib, else skipped with a note).
 
 The checks of issue 12, printed as PASS/FAIL lines: refine's time per frame at the largest size
@@ -138,22 +141,32 @@ def bench(args) -> dict:
         if base["exit_code"] != 0:
             raise SystemExit(f"bench_scale: reading {log} failed:\n{base.get('stderr_tail')}")
         observations = int(base["stdout"].split()[-1])
-        line_runs, point_runs = [], []
+        line_runs, point_runs, batch_runs = [], [], []
         for repeat in range(args.repeats):
             map_path = workdir / f"map_{frames}_{repeat}.json"
             line_runs.append(measure(_linebackend() + [
                 "refine", str(log), "--mode", "isam2", "--out", str(map_path), "--quiet"],
                 workdir, f"refine_{frames}_{repeat}", args.timeout))
+            this = [("refine", line_runs[-1])]
+            if args.batch:
+                batch_runs.append(measure(_linebackend() + [
+                    "refine", str(log), "--mode", "batch", "--out",
+                    str(workdir / f"map_batch_{frames}_{repeat}.json"), "--quiet"],
+                    workdir, f"batch_{frames}_{repeat}", args.timeout))
+                this.append(("batch", batch_runs[-1]))
             point_runs.append(measure(
                 [sys.executable, str(POINT_SCRIPT), str(log), str(gt), "--json"],
                 workdir, f"point_{frames}_{repeat}", args.timeout))
-            for kind, run in (("refine", line_runs[-1]), ("point", point_runs[-1])):
+            this.append(("point", point_runs[-1]))
+            for kind, run in this:
                 state = "" if run["exit_code"] == 0 else f"  FAILED (exit {run['exit_code']})"
                 state += "  (timed out)" if run["timed_out"] else ""
                 print(f"{frames:6d} frames  {kind:6s} run {repeat + 1}/{args.repeats}: "
                       f"{run['seconds']:8.2f} s  peak {run['peak_rss_mb']:7.1f} MB{state}",
                       flush=True)
         runs[frames] = {"base": base, "refine": line_runs, "point": point_runs}
+        if args.batch:
+            runs[frames]["batch"] = batch_runs
         refine_s, point_s = _median(line_runs, "seconds"), _median(point_runs, "seconds")
         refine_mb, point_mb = _median(line_runs, "peak_rss_mb"), _median(point_runs, "peak_rss_mb")
         base_mb = base["peak_rss_mb"]
@@ -173,6 +186,16 @@ def bench(args) -> dict:
             "refine_failures": sum(r["exit_code"] != 0 for r in line_runs),
             "point_failures": sum(r["exit_code"] != 0 for r in point_runs),
         })
+        if args.batch:
+            batch_s = _median(batch_runs, "seconds")
+            rows[-1].update({
+                "batch_s": batch_s, "batch_over_refine": batch_s / refine_s,
+                "batch_peak_rss_mb": _median(batch_runs, "peak_rss_mb"),
+                "batch_failures": sum(r["exit_code"] != 0 for r in batch_runs),
+                # per repeat, the batch run against the iSAM2 run just before it
+                "batch_over_refine_runs": [b["seconds"] / r["seconds"]
+                                           for b, r in zip(batch_runs, line_runs, strict=True)],
+            })
         first = rows[0]
         for row in rows:
             row["refine_per_frame_rel"] = row["refine_ms_per_frame"] / first["refine_ms_per_frame"]
@@ -183,7 +206,7 @@ def bench(args) -> dict:
 
 
 def checks(rows: list[dict]) -> list[dict]:
-    """Issue 12's two checks on the table."""
+    """Issue 12's checks on the table (two; three with the batch columns)."""
     growth = rows[-1]["refine_per_frame_rel"]
     measured = [r for r in rows if math.isfinite(r["ratio"])] or rows
     worst = max(measured, key=lambda r: r["ratio"])
@@ -197,7 +220,17 @@ def checks(rows: list[dict]) -> list[dict]:
                  + (f"; {missing} size(s) without a ratio: runs failed" if missing else "")
                  + ")",
          "value": worst["ratio"], "passed": bool(worst["ratio"] <= MAX_RATIO and not missing)},
-    ]
+    ] + ([_batch_check(rows)] if "batch_s" in rows[0] else [])
+
+
+def _batch_check(rows: list[dict]) -> dict:
+    worst = max(rows, key=lambda r: r["batch_over_refine"]
+                if math.isfinite(r["batch_over_refine"]) else math.inf)
+    failed = any(r["batch_failures"] or not math.isfinite(r["batch_over_refine"]) for r in rows)
+    return {"name": f"refine --mode batch <= the iSAM2 mode at every size (worst: "
+                    f"{worst['frames']} frames)",
+            "value": worst["batch_over_refine"],
+            "passed": bool(worst["batch_over_refine"] <= 1.0 and not failed)}
 
 
 def settings(args) -> dict:
@@ -241,12 +274,19 @@ def _cell(value, fmt: str) -> str:
     return fmt.format(value)
 
 
+BATCH_COLUMNS = [("batch_s", "batch s", "{:.2f}"),
+                 ("batch_over_refine", "batch / refine", "{:.2f}×")]
+
+
 def table_markdown(rows: list[dict]) -> str:
-    """The table as Markdown."""
-    lines = ["| " + " | ".join(title for _, title, _ in COLUMNS) + " |",
-             "|" + "---|" * len(COLUMNS)]
+    """The table as Markdown (with the batch columns after ``ratio`` when measured)."""
+    columns = list(COLUMNS)
+    if rows and "batch_s" in rows[0]:
+        columns[5:5] = BATCH_COLUMNS
+    lines = ["| " + " | ".join(title for _, title, _ in columns) + " |",
+             "|" + "---|" * len(columns)]
     for row in rows:
-        lines.append("| " + " | ".join(_cell(row[k], f) for k, _, f in COLUMNS) + " |")
+        lines.append("| " + " | ".join(_cell(row[k], f) for k, _, f in columns) + " |")
     return "\n".join(lines)
 
 
@@ -324,6 +364,8 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--pixel-sigma", type=float, default=0.8)
     parser.add_argument("--outlier-rate", type=float, default=0.05)
+    parser.add_argument("--batch", action="store_true",
+                        help="also measure refine --mode batch (and check batch <= isam2)")
     parser.add_argument("--timeout", type=float,
                         help="kill a run after this many seconds (counted as failed)")
     args = parser.parse_args(argv)

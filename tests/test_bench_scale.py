@@ -91,6 +91,18 @@ def test_bench_scale_end_to_end(tmp_path):
     # a rerun reuses the cached logs (no "simulated" line)
     again = subprocess.run(command, capture_output=True, text=True, check=True)
     assert "simulated" not in again.stdout and "simulated" in done.stdout
+    # --batch: the batch mode measured in the same repeats, its column and its check
+    with_batch = subprocess.run(command + ["--frames", "15", "--batch"], capture_output=True,
+                                text=True, check=True)
+    checks = [line for line in with_batch.stdout.splitlines()
+              if line.startswith(("PASS", "FAIL"))]
+    assert len(checks) == 3 and "refine --mode batch <= the iSAM2 mode" in checks[2]
+    assert "| batch s | batch / refine |" in with_batch.stdout
+    row = json.loads((out / "bench_scale.json").read_text())["rows"][0]
+    assert row["batch_failures"] == 0 and row["batch_s"] > 0
+    assert row["batch_over_refine"] == pytest.approx(row["batch_s"] / row["refine_s"])
+    batch_map = json.loads((out / "runs" / "map_batch_15_0.json").read_text())
+    assert batch_map["stats"]["mode"] == "batch"
 
 
 def test_tree_stats_of_a_known_bayes_tree(tmp_path):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import gtsam
 import numpy as np
 import pytest
@@ -148,6 +150,61 @@ def test_nielsen_schedule_does_not_alternate_on_a_strongly_nonlinear_direction()
     for run in runs.values():
         np.testing.assert_allclose(run.values.atPoint2(key), [1.0, 1.0], atol=1e-4)
     assert runs["nielsen"].solves < runs["fixed"].solves
+
+
+def _rosenbrock():
+    key = gtsam.symbol("p", 0)
+
+    def evaluate(this, values, H):  # noqa: ARG001 - a steep, curved valley
+        x, y = values.atPoint2(key)
+        if H is not None:
+            H[0] = np.array([[-20.0 * x, 10.0], [-1.0, 0.0]])
+        return np.array([10.0 * (y - x * x), 1.0 - x])
+
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2), [key], evaluate))
+    initial = gtsam.Values()
+    initial.insert(key, np.array([-1.2, 1.0]))
+    return graph, initial, key
+
+
+@pytest.mark.parametrize("tol, in_a_row", [(0.1, 3), (0.2, 2), (0.15, 4)])
+def test_stall_stop_ends_at_the_first_run_of_small_decreases(tol, in_a_row):
+    """The stall rule changes no step: the stalled run is the unstalled run cut at the first
+    ``in_a_row`` accepted steps in a row that each lowered the cost by at most ``tol`` of it
+    (found here from the unstalled run's costs)."""
+    graph, initial, key = _rosenbrock()
+    base = LMParams(max_iterations=500, relative_error_tol=1e-14, absolute_error_tol=1e-20,
+                    lambda_schedule="fixed")
+    full = levenberg_marquardt(graph, initial, base)
+    costs = [graph.error(initial)] + full.costs
+    expected, run = None, 0
+    for i in range(1, len(costs)):
+        run = run + 1 if costs[i - 1] - costs[i] <= tol * costs[i - 1] else 0
+        if run >= in_a_row:
+            expected = i
+            break
+    assert expected is not None and expected < full.iterations  # the valley makes a crawl
+    stalled = levenberg_marquardt(graph, initial, dataclasses.replace(
+        base, stall_relative_tol=tol, stall_iterations=in_a_row))
+    assert stalled.stop == "stalled" and stalled.iterations == expected
+    assert stalled.costs == full.costs[:expected]
+    states = []
+    levenberg_marquardt(graph, initial, base,
+                        on_iteration=lambda values: states.append(values.atPoint2(key)))
+    np.testing.assert_array_equal(stalled.values.atPoint2(key), states[expected - 1])
+
+
+def test_no_stall_without_a_run_of_small_decreases():
+    """The valley's crawl lowers the cost by 8–17 % per step: a 1 % stall rule never fires."""
+    graph, initial, key = _rosenbrock()
+    base = LMParams(max_iterations=500, relative_error_tol=1e-14, absolute_error_tol=1e-20,
+                    lambda_schedule="fixed")
+    full = levenberg_marquardt(graph, initial, base)
+    stalled = levenberg_marquardt(graph, initial, dataclasses.replace(
+        base, stall_relative_tol=0.01, stall_iterations=3))
+    assert stalled.stop == full.stop == "converged" and stalled.costs == full.costs
+    np.testing.assert_allclose(stalled.values.atPoint2(key), [1.0, 1.0], atol=1e-4)
 
 
 def test_unknown_lambda_schedule_is_an_error():
