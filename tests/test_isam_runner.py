@@ -152,7 +152,8 @@ def test_track_excluded_sets_follow_the_states(warehouse_log):
 def test_trust_region_per_landmark_changes_the_path_not_the_optimum(seed, monkeypatch):
     # The final LM with each line's step bounded and without: on a room log both end at the
     # same optimum (same landmarks, cost and poses); the bound only shortens the steps on the
-    # way (IsamConfig.final_max_line_step; 0.02 rad here, so that it surely acts).
+    # way (IsamConfig.final_max_line_step; 0.02 rad here, so that it surely acts). No stall
+    # stop: the short steps lower the cost slowly, and the optima are compared.
     import linebackend.isam as isam_module
     from linebackend.isam import IsamConfig
 
@@ -171,7 +172,7 @@ def test_trust_region_per_landmark_changes_the_path_not_the_optimum(seed, monkey
         builder = GraphBuilder(log.header)
         runner = IsamRunner(builder, IsamConfig(
             final_max_line_step=bound, final_relative_tol=1e-9, final_absolute_tol=1e-6,
-            final_relinearizations=200))
+            final_relinearizations=200, final_stall_relative_tol=None))  # converged tightly
         for frame in log.frames:
             runner.step(frame)
         runner.finish()
