@@ -129,9 +129,7 @@ def test_nielsen_schedule_reaches_gtsams_optimum(seed):
     assert ours.solves >= ours.iterations
 
 
-def test_nielsen_schedule_does_not_alternate_on_a_strongly_nonlinear_direction():
-    """A direction where the undamped step overshoots: GTSAM's schedule rejects it at every
-    other solve (λ ÷ 10 after each success), Nielsen's keeps λ where steps succeed."""
+def _rosenbrock():
     key = gtsam.symbol("p", 0)
 
     def evaluate(this, values, H):  # noqa: ARG001 - a steep, curved valley (Rosenbrock)
@@ -144,28 +142,19 @@ def test_nielsen_schedule_does_not_alternate_on_a_strongly_nonlinear_direction()
     graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2), [key], evaluate))
     initial = gtsam.Values()
     initial.insert(key, np.array([-1.2, 1.0]))
+    return graph, initial, key
+
+
+def test_nielsen_schedule_does_not_alternate_on_a_strongly_nonlinear_direction():
+    """A direction where the undamped step overshoots: GTSAM's schedule rejects it at every
+    other solve (λ ÷ 10 after each success), Nielsen's keeps λ where steps succeed."""
+    graph, initial, key = _rosenbrock()
     runs = {schedule: levenberg_marquardt(graph, initial, LMParams(
         max_iterations=500, relative_error_tol=1e-14, absolute_error_tol=1e-20,
         lambda_schedule=schedule)) for schedule in ("fixed", "nielsen")}
     for run in runs.values():
         np.testing.assert_allclose(run.values.atPoint2(key), [1.0, 1.0], atol=1e-4)
     assert runs["nielsen"].solves < runs["fixed"].solves
-
-
-def _rosenbrock():
-    key = gtsam.symbol("p", 0)
-
-    def evaluate(this, values, H):  # noqa: ARG001 - a steep, curved valley
-        x, y = values.atPoint2(key)
-        if H is not None:
-            H[0] = np.array([[-20.0 * x, 10.0], [-1.0, 0.0]])
-        return np.array([10.0 * (y - x * x), 1.0 - x])
-
-    graph = gtsam.NonlinearFactorGraph()
-    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2), [key], evaluate))
-    initial = gtsam.Values()
-    initial.insert(key, np.array([-1.2, 1.0]))
-    return graph, initial, key
 
 
 @pytest.mark.parametrize("tol, in_a_row", [(0.1, 3), (0.2, 2), (0.15, 4)])
