@@ -150,8 +150,8 @@ class IsamConfig:
     #: The final LM stops after 3 accepted steps in a row that each lowered the cost by at
     #: most this fraction of it (:attr:`LMParams.stall_relative_tol`; ``None``: off; not on a
     #: log weighted with the tiny σ floor): a crawl of weakly determined lines (measured,
-    #: docs/backend.md "The final LM's crawl"); the gate rounds and the pose steps after it
-    #: finish the convergence.
+    #: docs/backend.md, "The batch's online pass in steps of k frames, and the final LM's
+    #: crawl"); the gate rounds and the pose steps after it finish the convergence.
     final_stall_relative_tol: float | None = 1e-3
     #: λ schedule of the final LM (see :class:`LMParams`): Nielsen's does not alternate
     #: between rejected undamped and accepted damped steps (measured: half the solves).
@@ -349,7 +349,6 @@ class _Stage:
     values: gtsam.Values
     new_landmarks: list[int]
     frames: int = 0
-    build_seconds: float = 0.0
 
 
 def removal_update_params(graph: gtsam.NonlinearFactorGraph,
