@@ -44,6 +44,32 @@ def test_batch_with_covariances(small_log):
     assert lines and all(len(line["covariance"]) == 4 for line in lines)
 
 
+def test_online_update_every_reaches_the_batch_and_zero_is_an_error(small_log, capsys,
+                                                                     monkeypatch):
+    import linebackend.pipeline as pipeline
+
+    seen = []
+    original = pipeline.IsamRunner
+
+    def runner(builder, config):
+        seen.append(config.update_every)
+        return original(builder, config)
+
+    monkeypatch.setattr(pipeline, "IsamRunner", runner)
+    out = small_log / "map_k3.json"
+    assert main(["refine", str(small_log / "log.jsonl"), "--out", str(out), "--mode", "batch",
+                 "--online-update-every", "3", "--quiet"]) == 0
+    assert main(["refine", str(small_log / "log.jsonl"), "--out", str(out), "--quiet"]) == 0
+    assert seen == [3, 1]  # the batch's online pass; the isam2 mode one update per frame
+    assert json.loads(out.read_text())["stats"]["frames"] == 15
+    capsys.readouterr()
+    assert main(["refine", str(small_log / "log.jsonl"), "--out", str(small_log / "m0.json"),
+                 "--mode", "batch", "--online-update-every", "0", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--online-update-every must be >= 1" in err
+    assert not (small_log / "m0.json").exists()
+
+
 def test_bad_input_is_one_line_error(tmp_path, capsys):
     bad = tmp_path / "bad.jsonl"
     bad.write_text('{"format": "nope"}\n')
