@@ -409,6 +409,35 @@ def frame_update_params(graph: gtsam.NonlinearFactorGraph, removals: list[int],
     return _constrained_update_params(removals, constrained)
 
 
+_INDEX_SHIFT = 56  # gtsam.symbol(c, j) = (ord(c) << 56) | j (linebackend.factors.keys)
+_INDEX_MASK = (1 << _INDEX_SHIFT) - 1
+_POSE_BASE, _U_BASE, _W_BASE = pose_key(0), line_u_key(0), line_w_key(0)
+
+
+def _pose_keys_and_rows(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray]:
+    """Return the pose keys of ``values`` (sorted) and their poses as rows [R row-major, t]."""
+    keys = np.array(values.keys(), dtype=np.uint64)
+    keys = keys[(keys >> np.uint64(_INDEX_SHIFT)) == np.uint64(_POSE_BASE >> _INDEX_SHIFT)]
+    rows = gtsam.utilities.extractPose3(values)  # every Pose3, in key order: the poses
+    if rows.shape[0] != len(keys):
+        raise ValueError("a Pose3 value under a key that is not a pose key")
+    return keys, rows
+
+
+def _changed_pose_frames(previous: gtsam.Values, current: gtsam.Values) -> set[int]:
+    """Frames whose pose in ``current`` is new or not bit-for-bit the one in ``previous``."""
+    keys, rows = _pose_keys_and_rows(current)
+    if not len(keys):
+        return set()
+    old_keys, old_rows = _pose_keys_and_rows(previous)
+    at = np.minimum(np.searchsorted(old_keys, keys), max(len(old_keys) - 1, 0))
+    if len(old_keys):
+        same = (old_keys[at] == keys) & np.all(old_rows[at] == rows, axis=1)
+    else:
+        same = np.zeros(len(keys), dtype=bool)
+    return set((keys[~same] & np.uint64(_INDEX_MASK)).tolist())
+
+
 class IsamRunner:
     """Runs iSAM2 frame by frame over the increments of a :class:`GraphBuilder`.
 
@@ -964,26 +993,23 @@ class IsamRunner:
 
         iSAM2 back-substitutes only where the change exceeds its wildfire threshold, so the
         variables of the untouched parts of the Bayes tree keep their exact values; their
-        factors' χ² are those of the last full gate.
+        factors' χ² are those of the last full gate. The poses are compared as arrays (one
+        ``extractPose3`` of each estimate: a Python comparison per pose made this O(frames)
+        per full gate the largest part of it at 2000 frames), the lines' U and W one by one.
         """
         previous, current = self._gated_estimate, self.estimate
-        frames: set[int] = set()
+        frames = _changed_pose_frames(previous, current)
         lines: set[int] = set()
-        x, u, w = ord("x"), ord("u"), ord("w")
+        u, w = _U_BASE >> _INDEX_SHIFT, _W_BASE >> _INDEX_SHIFT
         for key in current.keys():
-            symbol = gtsam.Symbol(key)
-            kind = symbol.chr()
-            if kind == x:
-                if not (previous.exists(key) and previous.atPose3(key).equals(
-                        current.atPose3(key), 0.0)):
-                    frames.add(int(symbol.index()))
-            elif kind == u:
+            kind = key >> _INDEX_SHIFT
+            if kind == u:
                 if not (previous.exists(key) and previous.atRot3(key).equals(
                         current.atRot3(key), 0.0)):
-                    lines.add(int(symbol.index()))
+                    lines.add(key & _INDEX_MASK)
             elif kind == w and not (previous.exists(key) and previous.atRot2(key).equals(
                     current.atRot2(key), 0.0)):
-                lines.add(int(symbol.index()))
+                lines.add(key & _INDEX_MASK)
         return frames, lines
 
     def _gate_moved(self) -> None:

@@ -11,7 +11,7 @@ import pytest
 from linebackend.batch import BatchConfig
 from linebackend.datasets.synthetic import ObservationConfig, simulate
 from linebackend.evaluation import evaluate_map
-from linebackend.factors.keys import line_u_key, pose_key
+from linebackend.factors.keys import line_u_key, line_w_key, pose_key
 from linebackend.graph import GraphBuilder
 from linebackend.isam import IsamConfig, IsamRunner, _EstimateReader, isam2_params
 from linebackend.levenberg_marquardt import bound_block_steps
@@ -89,6 +89,71 @@ def test_gate_of_moved_variables_finds_what_the_whole_gate_finds(warehouse_log):
     assert len(checked) == len(warehouse_log.frames) // runner.config.full_gate_every
     # (on this log nearly every variable moves within 10 frames, so the unmoved set is often
     # empty; the removals' equality above is the property the gate relies on)
+
+
+def _moved_one_by_one(previous: gtsam.Values, current: gtsam.Values):
+    """Reference: every variable of ``current`` compared with ``equals(·, 0)`` one at a time."""
+    frames, lines = set(), set()
+    for key in current.keys():
+        symbol = gtsam.Symbol(key)
+        kind, index = chr(symbol.chr()), int(symbol.index())
+        at = {"x": "atPose3", "u": "atRot3", "w": "atRot2"}[kind]
+        if not (previous.exists(key)
+                and getattr(previous, at)(key).equals(getattr(current, at)(key), 0.0)):
+            (frames if kind == "x" else lines).add(index)
+    return frames, lines
+
+
+def test_moved_variables_are_found_to_the_last_bit():
+    """The array comparison of the poses finds what a comparison one at a time finds: a pose
+    one ulp off in one coordinate, a new pose, a line's U or W changed; a pose gone from the
+    estimate is not 'moved'; an empty previous estimate moves everything."""
+    rng = np.random.default_rng(3)
+    previous, current = gtsam.Values(), gtsam.Values()
+    for frame in range(40):
+        pose = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)), rng.normal(size=3))
+        previous.insert(pose_key(frame), pose)
+        current.insert(pose_key(frame), pose)
+    for line_id in range(5):
+        U, W = gtsam.Rot3.Expmap(rng.normal(size=3)), gtsam.Rot2(rng.normal())  # noqa: N806
+        for values in (previous, current):
+            values.insert(line_u_key(line_id), U)
+            values.insert(line_w_key(line_id), W)
+    t = current.atPose3(pose_key(7)).translation().copy()
+    t[1] = np.nextafter(t[1], np.inf)
+    current.update(pose_key(7), gtsam.Pose3(current.atPose3(pose_key(7)).rotation(), t))
+    R = current.atPose3(pose_key(30)).rotation().matrix().copy()  # noqa: N806
+    R[2, 0] = np.nextafter(R[2, 0], -np.inf)
+    current.update(pose_key(30), gtsam.Pose3(gtsam.Rot3(R), current.atPose3(pose_key(30))
+                                            .translation()))
+    current.insert(pose_key(55), gtsam.Pose3())
+    current.erase(pose_key(12))
+    current.update(line_u_key(2), current.atRot3(line_u_key(2)).compose(gtsam.Rot3.Rx(1e-12)))
+    current.update(line_w_key(4), gtsam.Rot2(current.atRot2(line_w_key(4)).theta() + 1e-12))
+    runner = IsamRunner(GraphBuilder(simulate("room", frames=3, seed=0).header))
+    runner._gated_estimate, runner.estimate = previous, current
+    assert runner._moved_since_full_gate() == ({7, 30, 55}, {2, 4})
+    assert runner._moved_since_full_gate() == _moved_one_by_one(previous, current)
+    runner._gated_estimate = gtsam.Values()
+    assert runner._moved_since_full_gate() == _moved_one_by_one(gtsam.Values(), current)
+    assert runner._moved_since_full_gate() == (set(range(40)) - {12} | {55}, set(range(5)))
+
+
+def test_moved_variables_of_a_run_match_the_comparison_one_at_a_time(warehouse_log):
+    builder = GraphBuilder(warehouse_log.header)
+    runner = IsamRunner(builder)
+    original, seen = runner._gate_moved, []
+
+    def compare():
+        found = runner._moved_since_full_gate()
+        assert found == _moved_one_by_one(runner._gated_estimate, runner.estimate)
+        seen.append(len(found[0]))
+        original()
+
+    runner._gate_moved = compare
+    for frame in warehouse_log.frames[:60]:
+        runner.step(frame)
+    assert len(seen) == 6 and max(seen) > 0
 
 
 def test_no_step_after_finish(warehouse_log):
