@@ -107,7 +107,8 @@ def _moved_one_by_one(previous: gtsam.Values, current: gtsam.Values):
 def test_moved_variables_are_found_to_the_last_bit():
     """The array comparison of the poses finds what a comparison one at a time finds: a pose
     one ulp off in one coordinate, a new pose, a line's U or W changed; a pose gone from the
-    estimate is not 'moved'; an empty previous estimate moves everything."""
+    estimate is not 'moved'; an empty previous estimate moves everything; a Pose3 under a key
+    outside the key scheme is ignored (the comparison one pose at a time)."""
     rng = np.random.default_rng(3)
     previous, current = gtsam.Values(), gtsam.Values()
     for frame in range(40):
@@ -137,6 +138,12 @@ def test_moved_variables_are_found_to_the_last_bit():
     runner._gated_estimate = gtsam.Values()
     assert runner._moved_since_full_gate() == _moved_one_by_one(gtsam.Values(), current)
     assert runner._moved_since_full_gate() == (set(range(40)) - {12} | {55}, set(range(5)))
+    # a Pose3 under a key outside the scheme: the rows no longer align, one pose at a time
+    other = gtsam.symbol("a", 0)
+    previous.insert(other, gtsam.Pose3())
+    current.insert(other, gtsam.Pose3(gtsam.Rot3(), np.array([1.0, 0.0, 0.0])))
+    runner._gated_estimate = previous
+    assert runner._moved_since_full_gate() == ({7, 30, 55}, {2, 4})
 
 
 def test_moved_variables_of_a_run_match_the_comparison_one_at_a_time(warehouse_log):
