@@ -25,7 +25,8 @@ checks, the backend's commit, the load average), ``bench_scale.md`` (the table) 
 (frames against ms per frame, both pipelines; needs matplotlib, else skipped with a note).
 
 The checks of issue 12, printed as PASS/FAIL lines: refine's time per frame at the largest size
-≤ 1.5× that at the smallest; refine ≤ 1.3× the point pipeline at every size.
+≤ 1.5× that at the smallest (SKIP with a single size); refine ≤ 1.3× the point pipeline at
+every size.
 """
 
 from __future__ import annotations
@@ -211,10 +212,15 @@ def checks(rows: list[dict]) -> list[dict]:
     measured = [r for r in rows if math.isfinite(r["ratio"])] or rows
     worst = max(measured, key=lambda r: r["ratio"])
     missing = len(rows) - len(measured) if measured is not rows else len(rows)
+    if len(rows) < 2:  # a size against itself is no growth check: SKIP, not PASS
+        per_frame = {"name": f"refine time/frame growth (one size, {rows[0]['frames']} frames: "
+                             "nothing to compare)", "value": math.nan, "passed": None}
+    else:
+        per_frame = {"name": f"refine time/frame at {rows[-1]['frames']} frames <= "
+                             f"{MAX_PER_FRAME_GROWTH}x that at {rows[0]['frames']}",
+                     "value": growth, "passed": bool(growth <= MAX_PER_FRAME_GROWTH)}
     return [
-        {"name": f"refine time/frame at {rows[-1]['frames']} frames <= {MAX_PER_FRAME_GROWTH}x "
-                 f"that at {rows[0]['frames']}",
-         "value": growth, "passed": bool(growth <= MAX_PER_FRAME_GROWTH)},
+        per_frame,
         {"name": f"refine <= {MAX_RATIO}x the point pipeline at every size "
                  f"(worst: {worst['frames']} frames"
                  + (f"; {missing} size(s) without a ratio: runs failed" if missing else "")
@@ -292,8 +298,12 @@ def table_markdown(rows: list[dict]) -> str:
 
 def check_lines(report: dict) -> list[str]:
     """The PASS/FAIL lines."""
-    return [f"{'PASS' if c['passed'] else 'FAIL'}: {c['name']} "
-            + (f"({c['value']:.2f}x)" if math.isfinite(c["value"]) else "(no value: runs failed)")
+    def state(c: dict) -> str:
+        return "SKIP" if c["passed"] is None else "PASS" if c["passed"] else "FAIL"
+
+    return [f"{state(c)}: {c['name']}"
+            + ("" if c["passed"] is None else f" ({c['value']:.2f}x)" if math.isfinite(c["value"])
+               else " (no value: runs failed)")
             for c in report["checks"]]
 
 

@@ -95,14 +95,33 @@ def test_bench_scale_end_to_end(tmp_path):
     with_batch = subprocess.run(command + ["--frames", "15", "--batch"], capture_output=True,
                                 text=True, check=True)
     checks = [line for line in with_batch.stdout.splitlines()
-              if line.startswith(("PASS", "FAIL"))]
+              if line.startswith(("PASS", "FAIL", "SKIP"))]
     assert len(checks) == 3 and "refine --mode batch <= the iSAM2 mode" in checks[2]
+    # one size: its per-frame growth against itself is no check (SKIP, not a PASS of 1.00x)
+    assert checks[0].startswith("SKIP: refine time/frame growth (one size, 15 frames")
     assert "| batch s | batch / refine |" in with_batch.stdout
     row = json.loads((out / "bench_scale.json").read_text())["rows"][0]
     assert row["batch_failures"] == 0 and row["batch_s"] > 0
     assert row["batch_over_refine"] == pytest.approx(row["batch_s"] / row["refine_s"])
     batch_map = json.loads((out / "runs" / "map_batch_15_0.json").read_text())
     assert batch_map["stats"]["mode"] == "batch"
+
+
+def test_bench_scale_checks_skip_growth_with_one_size():
+    bench = _load("bench_scale")
+    row = {"frames": 4000, "refine_per_frame_rel": 1.0, "ratio": 1.59}
+    one = bench.checks([row])
+    assert one[0]["passed"] is None and math.isnan(one[0]["value"])
+    lines = bench.check_lines({"checks": one})
+    assert lines[0] == ("SKIP: refine time/frame growth (one size, 4000 frames: nothing to "
+                        "compare)")
+    assert lines[1] == ("FAIL: refine <= 1.3x the point pipeline at every size (worst: 4000 "
+                        "frames) (1.59x)")
+    two = bench.checks([{"frames": 500, "refine_per_frame_rel": 1.0, "ratio": 3.2},
+                        {**row, "refine_per_frame_rel": 3.35}])
+    assert two[0]["passed"] is False and two[0]["value"] == 3.35
+    assert bench.check_lines({"checks": two})[0].startswith(
+        "FAIL: refine time/frame at 4000 frames <= 1.5x that at 500 (3.35x)")
 
 
 def test_tree_stats_of_a_known_bayes_tree(tmp_path):
