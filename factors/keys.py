@@ -19,6 +19,9 @@ LINE_W_SYMBOL = "w"
 
 _INDEX_BITS = 56
 _MAX_INDEX = 2**_INDEX_BITS
+#: A key is ``(ord(symbol) << INDEX_BITS) | index``: for vectorised reads of key arrays.
+INDEX_BITS = _INDEX_BITS
+INDEX_MASK = _MAX_INDEX - 1
 # gtsam.symbol(c, j) is (ord(c) << 56) | j: the keys are made in Python (0.15 µs per key instead
 # of 0.35 with gtsam.symbol and the old range check; about a million keys in a 2000-frame
 # refine); tests/test_keys.py checks the bits

@@ -409,9 +409,9 @@ def frame_update_params(graph: gtsam.NonlinearFactorGraph, removals: list[int],
     return _constrained_update_params(removals, constrained)
 
 
-_INDEX_SHIFT = 56  # gtsam.symbol(c, j) = (ord(c) << 56) | j (linebackend.factors.keys)
-_INDEX_MASK = (1 << _INDEX_SHIFT) - 1
-_POSE_BASE, _U_BASE, _W_BASE = pose_key(0), line_u_key(0), line_w_key(0)
+_INDEX_SHIFT, _INDEX_MASK = key_scheme.INDEX_BITS, key_scheme.INDEX_MASK
+_POSE_CODE = ord(key_scheme.POSE_SYMBOL)
+_U_CODE, _W_CODE = ord(key_scheme.LINE_U_SYMBOL), ord(key_scheme.LINE_W_SYMBOL)
 
 
 def _pose_keys_and_rows(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray] | None:
@@ -420,7 +420,7 @@ def _pose_keys_and_rows(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray] |
     ``None`` if some ``Pose3`` value is not under a pose key (the rows would not align).
     """
     keys = np.array(values.keys(), dtype=np.uint64)  # in key order, as extractPose3's rows
-    keys = keys[(keys >> np.uint64(_INDEX_SHIFT)) == np.uint64(_POSE_BASE >> _INDEX_SHIFT)]
+    keys = keys[(keys >> np.uint64(_INDEX_SHIFT)) == np.uint64(_POSE_CODE)]
     rows = gtsam.utilities.extractPose3(values)  # every Pose3 value, in key order
     return (keys, rows) if rows.shape[0] == len(keys) else None
 
@@ -430,7 +430,7 @@ def _changed_pose_frames(previous: gtsam.Values, current: gtsam.Values) -> set[i
     now, before = _pose_keys_and_rows(current), _pose_keys_and_rows(previous)
     if now is None or before is None:  # not the key scheme's values: one pose at a time
         return {int(key & _INDEX_MASK) for key in current.keys()
-                if key >> _INDEX_SHIFT == _POSE_BASE >> _INDEX_SHIFT
+                if key >> _INDEX_SHIFT == _POSE_CODE
                 and not (previous.exists(key)
                          and previous.atPose3(key).equals(current.atPose3(key), 0.0))}
     (keys, rows), (old_keys, old_rows) = now, before
@@ -1005,14 +1005,13 @@ class IsamRunner:
         previous, current = self._gated_estimate, self.estimate
         frames = _changed_pose_frames(previous, current)
         lines: set[int] = set()
-        u, w = _U_BASE >> _INDEX_SHIFT, _W_BASE >> _INDEX_SHIFT
         for key in current.keys():
             kind = key >> _INDEX_SHIFT
-            if kind == u:
+            if kind == _U_CODE:
                 if not (previous.exists(key) and previous.atRot3(key).equals(
                         current.atRot3(key), 0.0)):
                     lines.add(key & _INDEX_MASK)
-            elif kind == w and not (previous.exists(key) and previous.atRot2(key).equals(
+            elif kind == _W_CODE and not (previous.exists(key) and previous.atRot2(key).equals(
                     current.atRot2(key), 0.0)):
                 lines.add(key & _INDEX_MASK)
         return frames, lines

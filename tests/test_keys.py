@@ -47,3 +47,11 @@ def test_values_subset_types_by_the_symbol_and_rejects_foreign_keys():
     assert subset.atPose3(pose_key(3)).equals(source.atPose3(pose_key(3)), 0.0)
     with pytest.raises(ValueError, match="not of the key scheme"):
         copy_value(gtsam.Values(), gtsam.symbol("l", 5), source)
+
+
+def test_index_bits_and_mask_split_gtsams_symbols():
+    from linebackend.factors.keys import INDEX_BITS, INDEX_MASK
+
+    for c, j in (("x", 0), ("u", 17), ("w", 2**56 - 1)):
+        key = gtsam.symbol(c, j)
+        assert key >> INDEX_BITS == ord(c) and key & INDEX_MASK == j
