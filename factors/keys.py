@@ -12,6 +12,7 @@ Frame numbers and line ids must lie in ``[0, 2**56)`` (the index part of a GTSAM
 from __future__ import annotations
 
 import gtsam
+import numpy as np
 
 POSE_SYMBOL = "x"
 LINE_U_SYMBOL = "u"
@@ -60,6 +61,20 @@ def line_w_key(line_id: int) -> int:
 def key_symbol(key: int) -> str:
     """Return the symbol character of a key (``'x'``, ``'u'``, ``'w'`` in the key scheme)."""
     return chr((int(key) >> _INDEX_BITS) & 0xFF)
+
+
+def value_indices(values: gtsam.Values) -> dict[str, np.ndarray]:
+    """Return the indices (frames, line ids) of the keys of ``values`` per key-scheme symbol.
+
+    ``{'x': frames, 'u': line ids, 'w': line ids}``, each ascending (``gtsam.Values`` keeps
+    its keys in order, as ``gtsam.utilities.extractPose3`` its rows), from one
+    ``values.keys()`` instead of one ``exists`` per key; keys of other symbols are left out.
+    """
+    keys = np.array(values.keys(), dtype=np.uint64).reshape(-1)
+    symbols = keys >> np.uint64(INDEX_BITS)
+    indices = (keys & np.uint64(INDEX_MASK)).astype(np.int64)
+    return {symbol: indices[symbols == np.uint64(ord(symbol))]
+            for symbol in (POSE_SYMBOL, LINE_U_SYMBOL, LINE_W_SYMBOL)}
 
 
 def copy_value(values: gtsam.Values, key: int, source: gtsam.Values) -> None:

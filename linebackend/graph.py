@@ -79,7 +79,13 @@ import gtsam
 import numpy as np
 
 from linebackend.errors import InputError, InputWarning
-from linebackend.factors.keys import line_u_key, line_w_key, pose_key
+from linebackend.factors.keys import (
+    POSE_SYMBOL,
+    line_u_key,
+    line_w_key,
+    pose_key,
+    value_indices,
+)
 from linebackend.factors.line_prior import line_prior_factor
 from linebackend.factors.line_reprojection import LineReprojectionBatch, _GrowingArray
 from linebackend.geometry import orthonormal_from_plucker, plucker_from_orthonormal
@@ -740,8 +746,9 @@ class GraphBuilder:
         ``poses``: how many poses ``values`` holds (``extractPose3``); raises when not all of
         them are ours.
         """
-        frames = sorted(f for f in self.frames if values.exists(pose_key(f)))
-        if len(frames) != poses:
+        frames = value_indices(values)[POSE_SYMBOL].tolist()  # one keys() call, in key order
+        frame_row = self._frame_row
+        if len(frames) != poses or not all(f in frame_row for f in frames):
             raise InputError("the estimate holds poses of unknown frames")
         return frames
 

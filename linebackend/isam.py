@@ -414,33 +414,33 @@ _POSE_CODE = ord(key_scheme.POSE_SYMBOL)
 _U_CODE, _W_CODE = ord(key_scheme.LINE_U_SYMBOL), ord(key_scheme.LINE_W_SYMBOL)
 
 
-def _pose_keys_and_rows(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray] | None:
-    """Return the pose keys of ``values`` (sorted) and their poses as rows [R row-major, t].
+def _pose_frames_and_rows(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray] | None:
+    """Return the frames of the poses of ``values`` (ascending) and the poses as rows [R, t].
 
-    ``None`` if some ``Pose3`` value is not under a pose key (the rows would not align).
+    Rows ``[R row-major, t]`` of T_world_camera, as ``gtsam.utilities.extractPose3``; ``None``
+    if some ``Pose3`` value is not under a pose key (the rows would not align).
     """
-    keys = np.array(values.keys(), dtype=np.uint64)  # in key order, as extractPose3's rows
-    keys = keys[(keys >> np.uint64(_INDEX_SHIFT)) == np.uint64(_POSE_CODE)]
+    frames = key_scheme.value_indices(values)[key_scheme.POSE_SYMBOL]  # key order = frame order
     rows = gtsam.utilities.extractPose3(values)  # every Pose3 value, in key order
-    return (keys, rows) if rows.shape[0] == len(keys) else None
+    return (frames, rows) if rows.shape[0] == len(frames) else None
 
 
 def _changed_pose_frames(previous: gtsam.Values, current: gtsam.Values) -> set[int]:
     """Frames whose pose in ``current`` is new or not bit-for-bit the one in ``previous``."""
-    now, before = _pose_keys_and_rows(current), _pose_keys_and_rows(previous)
+    now, before = _pose_frames_and_rows(current), _pose_frames_and_rows(previous)
     if now is None or before is None:  # not the key scheme's values: one pose at a time
         return {int(key & _INDEX_MASK) for key in current.keys()
                 if key >> _INDEX_SHIFT == _POSE_CODE
                 and not (previous.exists(key)
                          and previous.atPose3(key).equals(current.atPose3(key), 0.0))}
-    (keys, rows), (old_keys, old_rows) = now, before
-    if not len(keys):
+    (frames, rows), (old_frames, old_rows) = now, before
+    if not len(frames):
         return set()
-    if not len(old_keys):
-        return set((keys & np.uint64(_INDEX_MASK)).tolist())
-    at = np.minimum(np.searchsorted(old_keys, keys), len(old_keys) - 1)
-    same = (old_keys[at] == keys) & np.all(old_rows[at] == rows, axis=1)
-    return set((keys[~same] & np.uint64(_INDEX_MASK)).tolist())
+    if not len(old_frames):
+        return set(frames.tolist())
+    at = np.minimum(np.searchsorted(old_frames, frames), len(old_frames) - 1)
+    same = (old_frames[at] == frames) & np.all(old_rows[at] == rows, axis=1)
+    return set(frames[~same].tolist())
 
 
 class IsamRunner:

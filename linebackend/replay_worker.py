@@ -57,7 +57,10 @@ QUEUE_FRAMES = 128
 POLL_S = 1.0
 
 _OBSERVATION_STATES = list(ObservationState)
-_STATE_CODE = {state: code for code, state in enumerate(_OBSERVATION_STATES)}
+# by the members' identities: an Enum's __hash__ is Python code (hash of its name), id() is not;
+# the states of every changed track are coded after every frame (1.9 M lookups over a
+# 1000-frame replay: 1.1 s with the Enum as key)
+_STATE_CODE_BY_ID = {id(state): code for code, state in enumerate(_OBSERVATION_STATES)}
 _ABORT = object()  # ends the sender thread (never sent)
 
 
@@ -113,6 +116,7 @@ class BuilderMirror:
             self._pose_frames = np.array(builder.estimate_frames(values, len(poses)),
                                          dtype=np.int64)
         tracks = []
+        codes = _STATE_CODE_BY_ID
         for line_id in builder.tracks.take_changed():
             track = builder.tracks[line_id]
             start = self._observations_sent.get(line_id, 0)
@@ -121,7 +125,7 @@ class BuilderMirror:
                 line_id, start, np.array(track.frames[start:n], dtype=np.int64),
                 np.array(track.rows[start:n], dtype=np.int64),
                 np.array(track.segments_px[start:n], dtype=float).reshape(-1, 4),
-                np.fromiter((_STATE_CODE[s] for s in track.states), dtype=np.int8, count=n),
+                np.array([codes[id(s)] for s in track.states], dtype=np.int8),
                 track.state, builder.anchors.get(line_id)))
             self._observations_sent[line_id] = n
         ids, us, ws = [], [], []

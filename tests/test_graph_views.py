@@ -90,3 +90,27 @@ def test_a_repeated_frame_is_a_clear_error():
     builder.add_frame(log.frames[0])
     with pytest.raises(InputError, match="frame 0 repeated"):
         builder.add_frame(log.frames[0])
+
+
+def test_estimate_frames_are_the_frames_with_poses_and_unknown_ones_an_error():
+    log = simulate("room", frames=8, seed=2, config=ObservationConfig())
+    builder = GraphBuilder(log.header)
+    runner = IsamRunner(builder)
+    for frame in log.frames:
+        runner.step(frame)
+    estimate = runner.estimate
+    poses = len(gtsam.utilities.extractPose3(estimate))
+    reference = [f for f in builder.frames if estimate.exists(pose_key(f))]
+    assert builder.estimate_frames(estimate, poses) == reference == sorted(builder.frames)
+    # a subset of the poses (as an estimate before later frames were added)
+    subset = gtsam.Values()
+    for f in reference[::3]:
+        subset.insert(pose_key(f), estimate.atPose3(pose_key(f)))
+    assert builder.estimate_frames(subset, len(reference[::3])) == reference[::3]
+    # a pose of a frame the builder never registered, and a Pose3 count that does not match
+    foreign = gtsam.Values(subset)
+    foreign.insert(pose_key(10**6), gtsam.Pose3())
+    with pytest.raises(InputError, match="poses of unknown frames"):
+        builder.estimate_frames(foreign, len(reference[::3]) + 1)
+    with pytest.raises(InputError, match="poses of unknown frames"):
+        builder.estimate_frames(subset, len(reference[::3]) + 1)

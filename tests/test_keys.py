@@ -55,3 +55,28 @@ def test_index_bits_and_mask_split_gtsams_symbols():
     for c, j in (("x", 0), ("u", 17), ("w", 2**56 - 1)):
         key = gtsam.symbol(c, j)
         assert key >> INDEX_BITS == ord(c) and key & INDEX_MASK == j
+
+
+def test_value_indices_against_gtsams_symbols_one_key_at_a_time():
+    from linebackend.factors.keys import value_indices
+
+    rng = np.random.default_rng(7)
+    values = gtsam.Values()
+    frames = sorted(set(rng.integers(0, 2**40, 30).tolist()) | {0, 2**56 - 1})
+    lines_u = sorted(set(rng.integers(0, 1000, 12).tolist()))
+    lines_w = lines_u[::2] + [5000]  # some lines with W only, one W without U
+    for f in reversed(frames):  # inserted out of order: Values keeps its keys sorted
+        values.insert(gtsam.symbol("x", f), gtsam.Pose3())
+    for j in lines_u:
+        values.insert(gtsam.symbol("u", j), gtsam.Rot3())
+    for j in lines_w:
+        values.insert(gtsam.symbol("w", j), gtsam.Rot2(0.1))
+    values.insert(gtsam.symbol("l", 3), gtsam.Point3(0, 0, 0))  # a foreign symbol: left out
+    indices = value_indices(values)
+    assert set(indices) == {"x", "u", "w"}
+    for symbol, expected in (("x", frames), ("u", lines_u), ("w", sorted(lines_w))):
+        assert indices[symbol].dtype == np.int64
+        assert indices[symbol].tolist() == expected
+        assert all(values.exists(gtsam.symbol(symbol, j)) for j in expected)
+    empty = value_indices(gtsam.Values())
+    assert [len(empty[s]) for s in "xuw"] == [0, 0, 0]
