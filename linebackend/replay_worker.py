@@ -325,8 +325,8 @@ class RecordingProcess:
 
     A ``python`` subprocess (not ``multiprocessing``: its start methods would import the
     caller's main module again in the child, a script without a ``__main__`` guard included);
-    items are pickled to its stdin by a sender thread (so the replay's process does not wait
-    on the pipe), at most :data:`QUEUE_FRAMES` of them waiting.
+    items are pickled by :meth:`send` and written to its stdin by a sender thread (so the
+    replay's process does not wait on the pipe), at most :data:`QUEUE_FRAMES` of them waiting.
     """
 
     def __init__(self, setup: _Setup) -> None:
@@ -345,10 +345,10 @@ class RecordingProcess:
         pipe = self._process.stdin
         try:
             while True:
-                item = self._queue.get()
-                if item is _ABORT:
+                data = self._queue.get()
+                if data is _ABORT:
                     break
-                pickle.dump(item, pipe, protocol=pickle.HIGHEST_PROTOCOL)
+                pipe.write(data)  # the GIL is released while the bytes go down the pipe
                 pipe.flush()
         except BaseException as exc:  # noqa: BLE001 - the pipe broke: the process ended
             self._send_error = exc
@@ -368,7 +368,15 @@ class RecordingProcess:
             return "error", f"exit code {self._process.returncode}"
 
     def send(self, item) -> None:
-        """Queue ``item``; waits while the queue is full, raises if the process ended."""
+        """Queue ``item``; waits while the queue is full, raises if the process ended.
+
+        ``item`` is pickled here, in the caller's thread: the sender thread only writes the
+        bytes. Pickled by the sender thread, it took the GIL from the iSAM2 steps in many
+        short turns while the pipe was full (1000-frame replay: the steps' wall time 2.0 s
+        above their CPU time, none in ``refine``).
+        """
+        if item is not _ABORT:
+            item = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
         while True:
             if self._send_error is not None or self._process.poll() is not None:
                 kind, detail = self._outcome()
