@@ -372,8 +372,8 @@ class RecordingProcess:
 
         ``item`` is pickled here, in the caller's thread: the sender thread only writes the
         bytes. Pickled by the sender thread, it took the GIL from the iSAM2 steps in many
-        short turns while the pipe was full (1000-frame replay: the steps' wall time 2.0 s
-        above their CPU time, none in ``refine``).
+        short turns while the pipe was full (1000-frame replay: the steps' wall time 1.7-2.0 s
+        above their CPU time, 0.5-0.6 s pickled here; none in ``refine``).
         """
         if item is not _ABORT:
             item = pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)

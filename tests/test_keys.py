@@ -64,7 +64,7 @@ def test_value_indices_against_gtsams_symbols_one_key_at_a_time():
     values = gtsam.Values()
     frames = sorted(set(rng.integers(0, 2**40, 30).tolist()) | {0, 2**56 - 1})
     lines_u = sorted(set(rng.integers(0, 1000, 12).tolist()))
-    lines_w = lines_u[::2] + [5000]  # some lines with W only, one W without U
+    lines_w = lines_u[::2] + [5000]  # some lines with U only, one W without U
     for f in reversed(frames):  # inserted out of order: Values keeps its keys sorted
         values.insert(gtsam.symbol("x", f), gtsam.Pose3())
     for j in lines_u:
