@@ -25,6 +25,7 @@ from linebackend.factors.keys import (
     line_u_key,
     line_w_key,
     pose_key,
+    value_indices,
     values_subset,
 )
 from linebackend.factors.line_prior import LINE_DOF, line_prior_factor
@@ -67,6 +68,7 @@ __all__ = [
     "line_w_key",
     "copy_value",
     "values_subset",
+    "value_indices",
     "key_symbol",
     "POSE_SYMBOL",
     "LINE_U_SYMBOL",
