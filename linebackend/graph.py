@@ -667,15 +667,19 @@ class GraphBuilder:
             cached = self._track_cache[track.line_id] = (rows, segments, n)
         return cached[0], cached[1]
 
-    def _inside_image(self, segment: np.ndarray) -> bool:
+    def _inside_image(self, segments: np.ndarray) -> np.ndarray:
+        """Per row of ``(n, 4)`` segments: finite and within ``max_outside_px`` of the image.
+
+        One pass over a frame's segments (one call per segment was 2 % of a 500-frame
+        ``refine``).
+        """
         margin = self.config.max_outside_px
         camera = self.header.camera
-        x, y = segment[0::2], segment[1::2]
-        return bool(
-            np.all(np.isfinite(segment))
-            and np.all((x >= -margin) & (x <= camera.width - 1 + margin))
-            and np.all((y >= -margin) & (y <= camera.height - 1 + margin))
-        )
+        x, y = segments[:, 0::2], segments[:, 1::2]
+        with np.errstate(invalid="ignore"):  # NaN compares False: outside
+            inside = ((x >= -margin) & (x <= camera.width - 1 + margin)
+                      & (y >= -margin) & (y <= camera.height - 1 + margin))
+        return np.all(inside, axis=1)
 
     # -- the main step ---------------------------------------------------------------------------
 
@@ -769,15 +773,16 @@ class GraphBuilder:
         # Observations, grouped by track id (a frame may hold several segments of one id).
         rows = getattr(frame, "rows", None)
         by_track: dict[int, list[int]] = {}
+        segments = np.asarray(frame.segments_px, dtype=float).reshape(-1, 4)
+        inside = self._inside_image(segments).tolist()
         for index, (track_id, segment) in enumerate(
-            zip(frame.track_ids, frame.segments_px, strict=True)
+            zip(np.asarray(frame.track_ids).tolist(), segments, strict=True)
         ):
             track_id = int(track_id)
             if track_id == UNASSOCIATED_TRACK_ID or track_id < 0:
                 self.unassociated_segments += 1
                 continue
-            segment = np.asarray(segment, dtype=float)
-            if not self._inside_image(segment):
+            if not inside[index]:
                 if not self.segments_outside_image:
                     warnings.warn(
                         f"frame {f}, row {index}: a segment lies more than "

@@ -86,3 +86,35 @@ def test_demo_prints_before_after_table(capsys):
     assert main(["demo", "--frames", "20"]) == 0
     out = capsys.readouterr().out
     assert "odometry alone" in out and "refined (iSAM2)" in out and "ATE RMSE" in out
+
+
+def test_a_command_imports_only_its_own_module(small_log, tmp_path):
+    """`linebackend refine` builds only refine's parser: the other commands' modules (and the
+    regression suite, the simulator) stay unimported; `--help` lists all."""
+    import subprocess
+    import sys
+
+    from linebackend.cli import SUBCOMMAND_MODULES
+
+    code = (
+        "import sys\n"
+        "from linebackend.cli import main\n"
+        f"assert main(['--debug', 'refine', {str(small_log / 'log.jsonl')!r}, '--out', "
+        f"{str(tmp_path / 'm.json')!r}, '--quiet']) == 0\n"
+        "print(sorted(m for m in sys.modules if m.startswith('linebackend')))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    loaded = set(eval(done.stdout.strip().splitlines()[-1]))  # noqa: S307 - our own output
+    assert "linebackend.commands.refine" in loaded
+    others = [m for m in SUBCOMMAND_MODULES if not m.endswith(".refine")]
+    assert not loaded & set(others)
+    assert not loaded & {"linebackend.regression", "linebackend.datasets.synthetic"}
+    listing = subprocess.run([sys.executable, "-m", "linebackend", "--help"],
+                             capture_output=True, text=True)
+    assert listing.returncode == 0
+    for module in SUBCOMMAND_MODULES:
+        assert module.rsplit(".", 1)[-1] in listing.stdout
+    wrong = subprocess.run([sys.executable, "-m", "linebackend", "refin"],
+                           capture_output=True, text=True)
+    assert wrong.returncode == 2 and "invalid choice" in wrong.stderr and "regress" in wrong.stderr

@@ -130,3 +130,35 @@ def test_segments_far_outside_the_image_are_a_counted_skip_with_one_warning():
     assert result.stats.segments_outside_image == 2
     for line in result.line_map.lines:
         assert np.all(np.isfinite(line.endpoints_world))
+
+
+def test_the_image_check_of_a_frame_matches_a_segment_by_segment_check():
+    """The frame's one-pass check against the rule written out per endpoint coordinate."""
+    log = simulate("room", frames=2, seed=1, config=ObservationConfig())
+    builder = GraphBuilder(log.header)
+    width, height = log.header.camera.width, log.header.camera.height
+    margin = builder.config.max_outside_px
+    rng = np.random.default_rng(7)
+    segments = rng.uniform(-2 * margin - 5, width + 2 * margin, size=(400, 4))
+    segments[:, 1::2] = rng.uniform(-2 * margin - 5, height + 2 * margin, size=(400, 2))
+    named = np.array([
+        [-margin, 0.0, width - 1 + margin, height - 1 + margin],  # exactly on the margins
+        [-margin - 1e-9, 0.0, 10.0, 10.0],  # just beyond the left margin
+        [10.0, 10.0, 10.0, height - 1 + margin + 1e-9],  # just beyond the bottom one
+        [np.nan, 10.0, 20.0, 20.0],
+        [10.0, np.inf, 20.0, 20.0],
+        [10.0, 10.0, -np.inf, 20.0],
+    ])
+    segments = np.vstack([segments, named])
+
+    def inside(segment):
+        if not all(np.isfinite(v) for v in segment):
+            return False
+        xs, ys = segment[0::2], segment[1::2]
+        return (all(-margin <= x <= width - 1 + margin for x in xs)
+                and all(-margin <= y <= height - 1 + margin for y in ys))
+
+    expected = [inside(s) for s in segments.tolist()]
+    assert builder._inside_image(segments).tolist() == expected
+    assert expected[-6:] == [True, False, False, False, False, False]
+    assert 50 < sum(expected) < 350  # both outcomes well represented
