@@ -356,8 +356,32 @@ def pose_matrices(estimate, frames: Sequence[int]) -> np.ndarray:
     arrays = getattr(estimate, "pose_matrices", None)
     if arrays is not None:
         return arrays(frames)
+    if isinstance(estimate, gtsam.Values) and len(frames) > estimate.size() // 8 + 16:
+        # Many of its poses (a full gate, the final LM's error): all rows in one C++ call
+        # (``extractPose3``, ~0.3 µs per value of the Values) instead of ~2.4 µs per pose read
+        # one by one (4000 poses 10.4 → 2.4 ms; the same doubles).
+        matrices = _pose_matrices_from_rows(estimate, frames)
+        if matrices is not None:
+            return matrices
     return np.array([estimate.atPose3(pose_key(int(f))).matrix() for f in frames]).reshape(
         -1, 4, 4)
+
+
+def _pose_matrices_from_rows(values: gtsam.Values, frames: Sequence[int]) -> np.ndarray | None:
+    """:func:`pose_matrices` from ``extractPose3``; ``None`` if a frame has no pose there."""
+    rows = gtsam.utilities.extractPose3(values)  # [r11 … r33, x, y, z] per pose, key order
+    held = value_indices(values)[POSE_SYMBOL]  # the frames of those rows, ascending
+    wanted = np.asarray(frames, dtype=np.int64).reshape(-1)
+    at = np.searchsorted(held, wanted)
+    if len(held) != len(rows) or np.any(at >= len(held)) or np.any(held[np.minimum(
+            at, len(held) - 1)] != wanted):
+        return None  # a missing pose: the one-by-one reading names it
+    chosen = rows[at]
+    matrices = np.zeros((len(wanted), 4, 4))
+    matrices[:, :3, :3] = chosen[:, :9].reshape(-1, 3, 3)
+    matrices[:, :3, 3] = chosen[:, 9:]
+    matrices[:, 3, 3] = 1.0
+    return matrices
 
 
 def line_arrays(estimate, line_ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:

@@ -114,3 +114,30 @@ def test_estimate_frames_are_the_frames_with_poses_and_unknown_ones_an_error():
         builder.estimate_frames(foreign, len(reference[::3]) + 1)
     with pytest.raises(InputError, match="poses of unknown frames"):
         builder.estimate_frames(subset, len(reference[::3]) + 1)
+
+
+@pytest.mark.parametrize("wanted", ["all", "most", "few", "unsorted", "repeated"])
+def test_pose_matrices_of_many_poses_equal_the_one_by_one_reading(wanted):
+    """Above a few poses ``pose_matrices`` reads a ``gtsam.Values`` by ``extractPose3``: the
+    same doubles as ``Pose3.matrix()`` of each pose; a frame without a pose stays an error."""
+    from linebackend.factors.keys import line_u_key
+    from linebackend.graph import pose_matrices
+
+    rng = np.random.default_rng(11)
+    values = gtsam.Values()
+    frames = sorted(rng.choice(10_000, size=300, replace=False).tolist())
+    for f in frames:
+        values.insert(pose_key(f), gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(size=3)),
+                                               rng.normal(scale=30.0, size=3)))
+    for j in range(40):  # other kinds of values among the poses
+        values.insert(line_u_key(j), gtsam.Rot3.Expmap(rng.normal(size=3)))
+    chosen = {"all": frames, "most": frames[::2], "few": frames[:5],
+              "unsorted": rng.permutation(frames).tolist(),
+              "repeated": (frames[:100] * 3)}[wanted]
+    expected = np.array([values.atPose3(pose_key(f)).matrix() for f in chosen])
+    got = pose_matrices(values, chosen)
+    assert got.shape == (len(chosen), 4, 4)
+    assert np.array_equal(got, expected)
+    absent = next(f for f in range(10_000) if f not in set(frames))
+    with pytest.raises(RuntimeError):
+        pose_matrices(values, [*chosen, absent])
