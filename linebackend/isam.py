@@ -411,7 +411,6 @@ def frame_update_params(graph: gtsam.NonlinearFactorGraph, removals: list[int],
 
 _INDEX_SHIFT, _INDEX_MASK = key_scheme.INDEX_BITS, key_scheme.INDEX_MASK
 _POSE_CODE = ord(key_scheme.POSE_SYMBOL)
-_U_CODE, _W_CODE = ord(key_scheme.LINE_U_SYMBOL), ord(key_scheme.LINE_W_SYMBOL)
 
 
 def _pose_frames_and_rows(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray] | None:
@@ -1000,20 +999,25 @@ class IsamRunner:
         variables of the untouched parts of the Bayes tree keep their exact values; their
         factors' χ² are those of the last full gate. The poses are compared as arrays (one
         ``extractPose3`` of each estimate; one ``Pose3.equals`` per pose took 9.0 ms per full
-        gate at 4000 poses, the arrays 2.6 ms), the lines' U and W one by one.
+        gate at 4000 poses, the arrays 2.6 ms), the lines' U and W one by one (the line ids
+        from one ``keys()`` of each; a line's W only when its U is unchanged).
         """
         previous, current = self._gated_estimate, self.estimate
         frames = _changed_pose_frames(previous, current)
+        now, before = key_scheme.value_indices(current), key_scheme.value_indices(previous)
         lines: set[int] = set()
-        for key in current.keys():
-            kind = key >> _INDEX_SHIFT
-            if kind == _U_CODE:
-                if not (previous.exists(key) and previous.atRot3(key).equals(
-                        current.atRot3(key), 0.0)):
-                    lines.add(key & _INDEX_MASK)
-            elif kind == _W_CODE and not (previous.exists(key) and previous.atRot2(key).equals(
-                    current.atRot2(key), 0.0)):
-                lines.add(key & _INDEX_MASK)
+        held = set(before["u"].tolist())
+        for j in now["u"].tolist():
+            key = line_u_key(j)
+            if j not in held or not previous.atRot3(key).equals(current.atRot3(key), 0.0):
+                lines.add(j)
+        held = set(before["w"].tolist())
+        for j in now["w"].tolist():  # W only where U did not already tell (most lines move)
+            if j in lines:
+                continue
+            key = line_w_key(j)
+            if j not in held or not previous.atRot2(key).equals(current.atRot2(key), 0.0):
+                lines.add(j)
         return frames, lines
 
     def _gate_moved(self) -> None:
