@@ -628,6 +628,11 @@ class GraphBuilder:
         self.tracks.set_observation(track, obs, ObservationState.ACTIVE, index)
         return index
 
+    def forget_pose_cache(self) -> None:
+        """Drop the pose rows :meth:`views` keeps and the estimate they were read from."""
+        self._pose_cache_owner = object()
+        self._pose_filled = np.zeros(0, dtype=bool)
+
     def views(
         self, track: Track, observations, estimate: gtsam.Values | None,
         current: tuple[int, gtsam.Pose3] | None = None,

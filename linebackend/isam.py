@@ -489,8 +489,8 @@ class IsamRunner:
         #: observation to a gate since (see :meth:`_gate_moved`)
         self._gated_estimate = gtsam.Values()
         self._lines_removed_from: set[int] = set()
-        #: inside / after :meth:`finish` (which converges outside the ISAM2: ``isam`` is left
-        #: as the frame steps made it, :attr:`estimate` is the converged one)
+        #: inside / after :meth:`finish` (which converges outside the ISAM2: without polishing
+        #: steps ``isam`` is released, empty, :attr:`estimate` is the converged one)
         self._finishing = False
         self._finished = False
         #: in finish(): whether the ISAM2 was rebuilt at the current estimate (polish steps)
@@ -660,6 +660,8 @@ class IsamRunner:
             # the robust kernel bounds their pull, the strict gate decides after convergence.
             self._readmit_fitting(self.online_outlier_chi2)
             self._readmit_queued()
+        if self._polish_steps() <= 0:
+            self._release_isam()
         local: list[int] | None = None  # the landmarks of a local round (None: whole graph)
         for round_index in range(self.config.final_gate_rounds + 1):
             if local is None:
@@ -743,8 +745,9 @@ class IsamRunner:
         It stops when an accepted step lowers the cost by less than ``final_absolute_tol`` or
         ``final_relative_tol`` of it, or after ``final_relinearizations`` iterations. With
         ``final_gauss_newton_steps`` > 0, undamped steps (a fresh ISAM2 each) polish the
-        optimum and the ISAM2 is rebuilt there; by default the ISAM2 is left as the frame
-        steps made it (the run is over: :attr:`estimate` is the result).
+        optimum and the ISAM2 is rebuilt there; by default :meth:`finish` released the online
+        ISAM2 before the first round (:meth:`_release_isam`; the run is over: :attr:`estimate`
+        is the result).
         """
         graph = self._active_graph()
         values = values_subset(self.estimate, graph.keyVector())
@@ -777,9 +780,7 @@ class IsamRunner:
         # cost is not taken.
         self.estimate = optimum
         self._isam_at_estimate = False
-        steps = self.config.final_gauss_newton_steps
-        if steps is None:
-            steps = 3 if self._stiff else 0
+        steps = self._polish_steps()
         if steps <= 0:
             return
         cost = float(graph.error(optimum))
@@ -796,6 +797,34 @@ class IsamRunner:
                 break
         self._rebuild_recovering(self.estimate)
         self._isam_at_estimate = True
+
+    def _polish_steps(self) -> int:
+        """Gauss–Newton polishing steps after each final LM (``final_gauss_newton_steps``)."""
+        steps = self.config.final_gauss_newton_steps
+        if steps is None:
+            steps = 3 if self._stiff else 0
+        return steps
+
+    def _release_isam(self) -> None:
+        """Free the online pass's ISAM2 before the final convergence, which does not use it.
+
+        Without polishing steps (:meth:`_polish_steps`, the default on noisy logs) nothing in
+        :meth:`finish` reads the ISAM2 after the online estimate (the LM works on the active
+        graph; a singular system rebuilds one, :meth:`_recover`), yet its Bayes tree (a dense
+        separator marginal per clique: most of its memory) was held while the LM's linearised
+        graph and eliminations came on top: the run's peak. Measured, the growing warehouse
+        log: peak RSS 263 → 251 MB at 1000 frames (the steps' peak 236; the LM reuses the
+        freed memory, the process does not give it back to the system). The ISAM2 left is
+        empty; the records lose their slots in the old one; the builder's cache of pose rows
+        let go of the estimate reader that held the old ISAM2.
+        """
+        self.isam, self._linearization_point = new_isam2(isam2_params(self.config, self._stiff))
+        self._reader = None
+        self._pending_removals = []
+        self._isam_at_estimate = False
+        for record in self.builder.records:
+            record.graph_index = -1
+        self.builder.forget_pose_cache()
 
     def _pose_steps(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                     cost: float | None = None) -> gtsam.Values:

@@ -234,3 +234,52 @@ def test_batch_no_local_round_when_off_or_when_the_gate_changed_much(log):
         result = run_batch(builder, start,
                            BatchConfig(local_round_fraction=fraction, outlier_rounds=4))
         assert result.local_rounds == 0
+
+
+def _released_run(log, monkeypatch=None):
+    """Run the frame steps, hold a weak reference to the online ISAM2, finish."""
+    import weakref
+
+    builder = GraphBuilder(log.header)
+    runner = IsamRunner(builder)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for frame in log.frames:
+            runner.step(frame)
+        online = weakref.ref(runner.isam)
+        size = runner.isam.size()
+        runner.finish()
+    return runner, online, size
+
+
+def test_finish_frees_the_online_isam2_and_converges_to_the_same_bits(log, monkeypatch):
+    """Without polishing steps the online ISAM2 is let go before the final LM (its tree under
+    the LM's eliminations was the run's peak memory): it is garbage once finish() returns,
+    and the converged estimate is bit for bit the one of a run that keeps it."""
+    import gc
+
+    released, online, size = _released_run(log)
+    gc.collect()
+    assert size > 0 and online() is None
+    assert released.isam.size() == 0  # the ISAM2 left is an empty one
+    monkeypatch.setattr(IsamRunner, "_release_isam", lambda self: None)
+    kept, kept_online, _ = _released_run(log)
+    assert kept_online() is kept.isam and kept.isam.size() == size
+    a, b = released.estimate, kept.estimate
+    assert sorted(a.keys()) == sorted(b.keys())
+    for key in a.keys():
+        kind = chr(gtsam.Symbol(key).chr())
+        at = {"x": "atPose3", "u": "atRot3", "w": "atRot2"}[kind]
+        assert getattr(a, at)(key).equals(getattr(b, at)(key), 0.0), gtsam.DefaultKeyFormatter(key)
+    assert released.outliers_removed == kept.outliers_removed
+    assert released.readmitted == kept.readmitted
+
+
+def test_finish_keeps_an_isam2_where_it_polishes():
+    """A log weighted with the tiny σ floor polishes by Gauss–Newton steps in fresh ISAM2s:
+    finish() ends with the ISAM2 at the polished estimate, not an empty one."""
+    exact = simulate("room", frames=12, seed=2,
+                     config=ObservationConfig.noise_free(odometry_sigma=(1e-3,) * 6))
+    runner, _, _ = _released_run(exact)
+    assert runner._stiff and runner._polish_steps() > 0
+    assert runner.isam.size() > 0
