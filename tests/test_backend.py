@@ -341,9 +341,10 @@ def test_isam2_callbacks_get_the_linearisation_point_without_a_copy():
     runner = IsamRunner(GraphBuilder(log.header))
     for frame in log.frames:
         runner.step(frame)
-    runner.finish()
     assert runner._linearization_point is runner.isam.getLinearizationPoint()
     assert runner._linearization_point.size() > 0
+    runner.finish()  # releases the online ISAM2 (no polishing on a noisy log): a fresh one
+    assert runner._linearization_point is runner.isam.getLinearizationPoint()
 
 
 def test_full_relinearisation_means_every_line_factor_was_linearised():
