@@ -272,11 +272,22 @@ def run_cli(args, **kwargs):
                           text=True, cwd=ROOT, timeout=600, **kwargs)
 
 
+def _default_sigint() -> None:
+    """In the sweep's process before exec: SIGINT's default action, as in a terminal.
+
+    A test run started in the background of a non-interactive shell (``nohup … &``) inherits
+    SIGINT ignored, and Python then installs no KeyboardInterrupt handler: the sweep would run
+    on through the Ctrl-C these tests send (seen: exit code 0 instead of 130).
+    """
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def interrupt_mid_sweep(out: Path, sig: int) -> int:
     """Start the tiny sweep, send ``sig`` to its process group once two rows are on disk."""
     process = subprocess.Popen([sys.executable, "-m", "linebackend", *TINY_SWEEP, "--out",
                                 str(out)], cwd=ROOT, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL, start_new_session=True)
+                               stderr=subprocess.DEVNULL, start_new_session=True,
+                               preexec_fn=_default_sigint)
     deadline = time.monotonic() + 300
     try:
         while len(read_rows(out)) < 2:
@@ -347,7 +358,7 @@ def test_interrupted_dask_sweep_leaves_no_process_and_resumes(tmp_path, how):
     process = subprocess.Popen([sys.executable, "-m", "linebackend", *TINY_SWEEP, "--out",
                                 str(out), "--executor", "dask", "--scheduler", "local:2"],
                                cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                               start_new_session=True)
+                               start_new_session=True, preexec_fn=_default_sigint)
     deadline = time.monotonic() + 300
     try:
         while len(read_rows(out)) < 2:
