@@ -283,3 +283,34 @@ def test_finish_keeps_an_isam2_where_it_polishes():
     runner, _, _ = _released_run(exact)
     assert runner._stiff and runner._polish_steps() > 0
     assert runner.isam.size() > 0
+
+
+def test_hand_over_frees_the_online_isam2_and_ends_the_run(log, monkeypatch):
+    """The batch uses no ISAM2: hand_over() lets go of the online one (garbage afterwards), the
+    estimate it hands over is bit for bit that of a run that keeps it, and no step follows."""
+    import gc
+    import weakref
+
+    def handed(release: bool):
+        if not release:
+            monkeypatch.setattr(IsamRunner, "_release_isam", lambda self: None)
+        runner = IsamRunner(GraphBuilder(log.header), IsamConfig(update_every=2))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for frame in log.frames:
+                runner.step(frame)
+            online = weakref.ref(runner.isam)
+            estimate = runner.hand_over()
+        gc.collect()
+        return runner, online, estimate
+
+    runner, online, released = handed(True)
+    assert online() is None and runner.isam.size() == 0
+    with pytest.raises(RuntimeError, match="the run is over"):
+        runner.step(log.frames[-1])
+    _, kept_online, kept = handed(False)
+    assert kept_online() is not None
+    assert sorted(released.keys()) == sorted(kept.keys())
+    for key in kept.keys():
+        at = {"x": "atPose3", "u": "atRot3", "w": "atRot2"}[chr(gtsam.Symbol(key).chr())]
+        assert getattr(released, at)(key).equals(getattr(kept, at)(key), 0.0)
