@@ -35,8 +35,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
     ``only``: the name of one subcommand (its module's last name): only that module is
     imported and only its parser added (:func:`main`, once it knows the command: the other
-    commands' modules cost 0.11 s of imports per run, measured). An unknown name builds the
-    full parser.
+    commands' modules cost 0.075 s of imports and 8 MB of memory per run, measured — the
+    simulator with OpenCV, the regression suite). An unknown name builds the full parser.
     """
     names = [module_name.rsplit(".", 1)[-1] for module_name in SUBCOMMAND_MODULES]
     modules = SUBCOMMAND_MODULES
