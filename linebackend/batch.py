@@ -61,6 +61,10 @@ class BatchConfig:
     pose_step_tol: float = float("inf")
     #: see :class:`linebackend.levenberg_marquardt.LMParams`
     lambda_schedule: str = "nielsen"
+    #: after a rejected LM step λ is at least this, as the iSAM2 mode's
+    #: ``final_rejection_lambda_floor`` (and, as there, not on a log weighted with the tiny σ
+    #: floor); ``None``: off
+    rejection_lambda_floor: float | None = 1e-3
     diagonal_damping: bool = True
     #: trust region per landmark (rad, |(θ, φ)| of its step), as the iSAM2 mode's
     #: ``final_max_line_step`` (:class:`linebackend.isam.IsamConfig`); ``None``: off
@@ -167,6 +171,7 @@ def _optimise(graph, initial, config, costs, on_iteration=None, frozen=None, fra
             lambda_schedule=config.lambda_schedule,
             diagonal_damping=config.diagonal_damping,
             stall_relative_tol=None if stiff else config.stall_relative_tol,
+            rejection_lambda_floor=None if stiff else config.rejection_lambda_floor,
         ),
         on_iteration=on_iteration,
         frozen=frozen,

@@ -159,6 +159,14 @@ class IsamConfig:
     #: Nielsen's stopped in a worse optimum (measured, noise-free corridor 40 frames: ATE
     #: 0.44 m instead of 2.9 cm), else Nielsen's.
     final_lambda_schedule: str | None = None
+    #: After a rejected step of the final LM, λ is at least this
+    #: (:attr:`LMParams.rejection_lambda_floor`; ``None``: off; not on a log weighted with the
+    #: tiny σ floor, whose final LM keeps GTSAM's schedule). Measured, growing warehouse
+    #: (whole ``refine``, one session): 2000 frames the final LMs' solves 26 → 14, their time
+    #: 18.6 → 12.3 s, ``finish`` 22.2 → 16.0 s, the final cost 46 318.5 → 46 315.0, ATE and
+    #: coverage the same; 1000 frames solves 17 → 12 (docs/backend.md, "The final LM's
+    #: rejected steps").
+    final_rejection_lambda_floor: float | None = 1e-3
     #: Undamped Gauss–Newton polishing steps after each final LM (each a fresh ISAM2 over the
     #: whole graph). ``None``: 3 for a log weighted with the tiny σ floor (σ = 0: exact
     #: segments), where they converge quadratically to the exact optimum (the noise-free room
@@ -763,6 +771,8 @@ class IsamRunner:
             lambda_schedule=self.config.final_lambda_schedule or (
                 "fixed" if self._stiff else "nielsen"),
             stall_relative_tol=None if self._stiff else self.config.final_stall_relative_tol,
+            rejection_lambda_floor=(None if self._stiff
+                                    else self.config.final_rejection_lambda_floor),
         )
         try:
             lm = levenberg_marquardt(graph, values, params, frozen=self.builder.batch.frozen,

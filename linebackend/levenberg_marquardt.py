@@ -14,7 +14,8 @@ identity, or with ``diagonal_damping`` the diagonal of ``JᵀJ`` clamped to
 [``min_diagonal``, ``max_diagonal``]); a step is accepted when the cost does not increase and the
 model fidelity (actual / predicted decrease) is at least ``min_model_fidelity`` — then
 ``λ /= lambda_factor`` — else ``λ *= lambda_factor`` and the step is retried, giving up when λ
-exceeds ``lambda_upper_bound``. A singular damped system (``IndeterminantLinearSystem``) counts
+exceeds ``lambda_upper_bound`` (after a rejection λ is at least ``rejection_lambda_floor``,
+if set). A singular damped system (``IndeterminantLinearSystem``) counts
 as a rejected step. Convergence: relative or absolute cost decrease at most the tolerances.
 An optional ``refine`` step after an accepted one whose fidelity was poor (e.g. landmarks
 refined alone at the new poses) is kept only where it does not raise the cost; the decrease
@@ -65,6 +66,14 @@ class LMParams:
     #: steps after the final LM).
     stall_relative_tol: float | None = None
     stall_iterations: int = 3
+    #: After a rejected step λ is at least this (``None``: the schedule alone). With diagonal
+    #: damping λ is the damping relative to each variable's own curvature, and below about
+    #: 1e-3 it hardly changes the step of the few directions whose quadratic model failed:
+    #: the schedule's doublings from a small λ then re-solve nearly the same step again and
+    #: again (measured, growing warehouse 2000 frames, the final LM: rejected at λ = 2.4e-7,
+    #: 4.9e-7, 1.9e-6, 1.6e-5 and 2.5e-4 with the same predicted decrease within 50 %, accepted
+    #: at 8.0e-3; docs/backend.md, "The final LM's rejected steps").
+    rejection_lambda_floor: float | None = None
 
 
 @dataclass
@@ -81,6 +90,8 @@ class LMResult:
     solves: int = 0
     #: Accepted steps after which ``refine`` lowered the cost further (or kept it).
     refined: int = 0
+    #: λ of every solve, in order (accepted and rejected trial steps).
+    lambdas: list[float] = field(default_factory=list)
 
 
 def is_indeterminant(exc: BaseException) -> bool:
@@ -205,6 +216,7 @@ def levenberg_marquardt(
             for key, root_d, zeros, unit in damping:
                 damped.add(gtsam.JacobianFactor(key, np.diag(root_lambda * root_d), zeros, unit))
             result.solves += 1
+            result.lambdas.append(lam)
             if ordering is None:  # the structure is fixed: one COLAMD ordering for every solve
                 ordering = gtsam.Ordering.ColamdGaussianFactorGraph(damped)
             try:
@@ -235,6 +247,8 @@ def levenberg_marquardt(
                 nu *= 2.0
             else:
                 lam *= params.lambda_factor
+            if params.rejection_lambda_floor is not None:
+                lam = max(lam, params.rejection_lambda_floor)
             if lam >= params.lambda_upper_bound:
                 result.stop = "lambda_upper_bound"
                 result.values, result.error = values, error

@@ -112,14 +112,19 @@ def test_empty_graph_and_zero_cost_return_the_start():
     assert result.iterations == 0 and result.values is initial
 
 
+def _gtsam_optimum(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values) -> gtsam.Values:
+    """GTSAM's own LM to a tight relative tolerance (the independent reference optimum)."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(0.0)
+    return gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_nielsen_schedule_reaches_gtsams_optimum(seed):
     """The Nielsen λ schedule: the same optimum as GTSAM's LM, costs never increase."""
     graph, initial = bundle_problem(seed)
-    params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(1e-10)
-    params.setAbsoluteErrorTol(0.0)
-    their_values = gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+    their_values = _gtsam_optimum(graph, initial)
     ours = levenberg_marquardt(graph, initial, LMParams(
         relative_error_tol=1e-10, absolute_error_tol=0.0, diagonal_damping=True,
         lambda_schedule="nielsen"))
@@ -240,3 +245,40 @@ def test_bounded_points_reach_gtsams_optimum_with_every_step_in_its_bound(seed):
     assert bounded.error == pytest.approx(graph.error(reference), rel=1e-6)
     for k in points:
         np.testing.assert_allclose(bounded.values.atPoint3(k), reference.atPoint3(k), atol=1e-5)
+
+
+def test_rejection_floor_raises_lambda_only_after_a_rejected_step():
+    """λ of every solve (``LMResult.lambdas``): the floored run follows the schedule's own λ
+    until its first rejection, and after every rejection solves at λ ≥ the floor; on the
+    curved valley it still reaches the minimum. GTSAM's fixed schedule, where λ falls (÷ 10)
+    after every accepted step and rises after every rejected one, so that the rejections can
+    be read from the λ sequence itself."""
+    graph, initial, key = _rosenbrock()
+    base = LMParams(max_iterations=500, relative_error_tol=1e-14, absolute_error_tol=1e-20,
+                    lambda_schedule="fixed")
+    free = levenberg_marquardt(graph, initial, base)
+    floor = 0.05
+    floored = levenberg_marquardt(graph, initial, dataclasses.replace(
+        base, rejection_lambda_floor=floor))
+    for run in (free, floored):
+        assert len(run.lambdas) == run.solves
+        np.testing.assert_allclose(run.values.atPoint2(key), [1.0, 1.0], atol=1e-4)
+    # which solves were rejected: λ went up from one solve to the next
+    rejected = [b > a for a, b in zip(free.lambdas, free.lambdas[1:])]
+    assert any(rejected)  # the valley makes the undamped steps fail
+    first = rejected.index(True)
+    assert floored.lambdas[:first + 1] == free.lambdas[:first + 1]
+    after = [b for a, b in zip(floored.lambdas, floored.lambdas[1:]) if b > a]
+    assert after and min(after) >= floor
+    assert len(after) == floored.solves - floored.iterations - (floored.stop != "converged")
+
+
+def test_rejection_floor_reaches_gtsams_optimum():
+    graph, initial = bundle_problem(1)
+    their_values = _gtsam_optimum(graph, initial)
+    ours = levenberg_marquardt(graph, initial, LMParams(
+        relative_error_tol=1e-10, absolute_error_tol=0.0, diagonal_damping=True,
+        lambda_schedule="nielsen", rejection_lambda_floor=1e-3))
+    assert ours.stop == "converged"
+    assert ours.error == pytest.approx(graph.error(their_values), rel=1e-7)
+    assert all(b <= a for a, b in zip(ours.costs, ours.costs[1:]))
