@@ -968,10 +968,11 @@ def line_uncertainties(K, rotations, centres, segments, d, m,  # noqa: N803
     jac_dm[:, 3:, 1] = -w1[:, None] * u[:, :, 2]
     jac_dm[:, 3:, 2] = w1[:, None] * u[:, :, 1]
     jac_dm[:, 3:, 3] = -w2[:, None] * u[:, :, 0]
-    dmc_dtangent = dmc_dd @ jac_dm[:, :3] + Rt @ jac_dm[:, 3:]
-    jac = de_dmc @ dmc_dtangent  # (n, 2, 4)
-    information = np.add.reduceat(np.einsum("nki,nkj->nij", jac, jac), starts,
-                                  axis=0) / pixel_sigma**2
+    with np.errstate(over="ignore", invalid="ignore"):  # w2 = 0: as in _line_uncertainty
+        dmc_dtangent = dmc_dd @ jac_dm[:, :3] + Rt @ jac_dm[:, 3:]
+        jac = de_dmc @ dmc_dtangent  # (n, 2, 4)
+        information = np.add.reduceat(np.einsum("nki,nkj->nij", jac, jac), starts,
+                                      axis=0) / pixel_sigma**2
     return _uncertainties_of_information(information, w)
 
 
@@ -1080,8 +1081,12 @@ def _line_uncertainty(K, rotations, centres, segments, d, m, pixel_sigma):  # no
     moment = np.asarray(m, dtype=float) - np.array(_cross3(origin.tolist(), d.tolist()))
     rot_u, w = _orthonormal_from_plucker_unchecked(d, moment.reshape(-1), 1e-6)
     views = _JacobianViews(K, rotations, centres - origin, segments)
-    jac = views.jacobian(*views.errors(rot_u, w)).reshape(-1, 4)
-    information = jac.T @ jac / pixel_sigma**2
+    # A line through the views' centroid (w2 = 0: e.g. every view from one camera centre, a
+    # camera turning on the spot) has Jacobians that overflow; its information is then not
+    # finite and _uncertainty_of_information makes the uncertainty infinite (UNCERTAIN).
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        jac = views.jacobian(*views.errors(rot_u, w)).reshape(-1, 4)
+        information = jac.T @ jac / pixel_sigma**2
     return _uncertainty_of_information(information, w)
 
 

@@ -568,7 +568,8 @@ def line_uncertainty(
     rot_u, w = orthonormal_from_plucker(d, moment, klein_tol=1e-6)
     _, jac = line_errors_and_jacobian(K, rotations, centres - origin, segments, rot_u, w)
     jac = jac.reshape(-1, 4)
-    information = jac.T @ jac / pixel_sigma**2
+    with np.errstate(over="ignore", invalid="ignore"):  # w2 = 0 overflows (the fast code too)
+        information = jac.T @ jac / pixel_sigma**2
     try:
         covariance = np.linalg.inv(information)
     except np.linalg.LinAlgError:

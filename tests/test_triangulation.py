@@ -1,3 +1,5 @@
+import warnings
+
 import gtsam
 import numpy as np
 import pytest
@@ -10,6 +12,7 @@ from linebackend.triangulation import (
     backprojection_planes,
     line_errors_and_jacobian,
     line_reprojection_errors,
+    line_uncertainties,
     line_uncertainty,
     linearisation_asymmetry,
     refine_line,
@@ -113,6 +116,38 @@ def test_line_parallel_to_forward_motion_fails_the_angle_gate():
     res = triangulate_line(CAMERA.K, R, t, obs)
     assert res.status is TriangulationStatus.SMALL_ANGLE
     assert res.max_plane_angle_deg < 1e-3
+
+
+def _turning_on_the_spot():
+    """Five views from one camera centre (a camera turning on the spot), one line at ~5 m."""
+    centre = np.array([1.0, 2.0, 0.5])
+    poses = [gtsam.Pose3(gtsam.Rot3.Yaw(0.05 * k), centre) for k in range(5)]
+    # the camera looks along its z: put the line ahead of the first view's z axis
+    R0 = poses[0].rotation().matrix()  # noqa: N806
+    seg = np.array([[centre + R0 @ [-0.5, 0.3, 5.0], centre + R0 @ [0.6, -0.2, 5.5]]])
+    obs = observe(CAMERA, poses, seg)[:, 0]
+    R, t = _arrays(poses)  # noqa: N806
+    return R, t, obs, centre, seg[0]
+
+
+def test_a_camera_turning_on_the_spot_gives_no_line_and_no_numpy_warning():
+    # Degenerate case: no baseline. Every back-projection plane holds the one centre and the
+    # line, so the depth is undetermined; the line's uncertainty is infinite, and computing it
+    # on a line through the centre (w2 = 0: the Jacobians overflow) warns of nothing.
+    R, t, obs, centre, (p, q) = _turning_on_the_spot()  # noqa: N806
+    assert np.isfinite(obs).all()
+    d = (q - p) / np.linalg.norm(q - p)
+    through_centre = np.cross(centre, d)  # the line through the centre, parallel to the truth
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a RuntimeWarning fails the test
+        res = triangulate_line(CAMERA.K, R, t, obs)
+        u = line_uncertainty(CAMERA.K, R, t, obs, d, through_centre, 1.0)
+        (us,) = line_uncertainties(CAMERA.K, [R], [t], [obs], d[None], through_centre[None], 1.0)
+    assert res.ok is False
+    for uncertainty in (u, us):
+        assert uncertainty.position_sigma_m == np.inf
+        assert uncertainty.direction_sigma_deg == np.inf
+        assert not np.isfinite(uncertainty.covariance).any()
 
 
 def test_wrong_association_is_rejected_and_the_rest_triangulated():
